@@ -1,0 +1,1 @@
+"""Mitsuba integrator plugins of lightslice-mi, one per module, registered on import."""

@@ -1,0 +1,174 @@
+"""Shared render plumbing of the many-lights integrators.
+
+Every integrator of this package renders the same way (paper, section 3): gather points (rows of A),
+VPLs (columns of A), then an integrator-specific estimate of the row sums I(i) = sum_j A(i, j), splatted
+to the film with its reconstruction filter. Subclasses implement only :meth:`ManyLightsIntegrator.solve`.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import drjit as dr
+import mitsuba as mi
+from mitsuba.ad.integrators.common import ADIntegrator
+
+from lightslice_mi import check_variant
+from lightslice_mi.errors import LightsliceError
+from lightslice_mi.gather import sample_gather_points
+from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.progress import Progress, warn
+from lightslice_mi.vpl import generate_vpls
+
+_MISSING = object()
+
+
+def read_prop(props: mi.Properties, plugin: str, name: str, default: Any, kind: type,
+              minimum: float | None = None, maximum: float | None = None, min_inclusive: bool = True) -> Any:
+    """Read and validate one plugin property; raise a one-line :class:`LightsliceError` if bad."""
+    value = props[name] if props.has_property(name) else _MISSING
+    if value is _MISSING:
+        value = default
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise LightsliceError(f"{plugin}: property '{name}' must be an integer, got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise LightsliceError(f"{plugin}: property '{name}' must be a number, got {value!r}")
+        value = float(value)
+    elif kind is bool:
+        if not isinstance(value, bool):
+            raise LightsliceError(f"{plugin}: property '{name}' must be true or false, got {value!r}")
+    low_bad = minimum is not None and (value < minimum if min_inclusive else value <= minimum)
+    if low_bad or (maximum is not None and value > maximum):
+        rng = f"{'>=' if min_inclusive else '>'} {minimum}" if minimum is not None else ""
+        if maximum is not None:
+            rng += (" and " if rng else "") + f"<= {maximum}"
+        raise LightsliceError(f"{plugin}: property '{name}' = {value!r} is out of range (must be {rng})")
+    return value
+
+
+class ManyLightsIntegrator(ADIntegrator):
+    """Base class: gather points, VPLs and the transport matrix A, shared by all integrators.
+
+    .. pluginparameters::
+
+     * - num_vpls
+       - |int|
+       - Total number of VPLs n (direct + indirect, see :mod:`lightslice_mi.vpl`). (Default: 100000)
+     * - max_depth
+       - |int|
+       - Longest path length, as in Mitsuba's ``path``: 1 = visible emitters, 2 = direct lighting.
+         -1 is not allowed (VPL paths need a bound). (Default: 8)
+     * - clamp
+       - |float|
+       - Distance clamp: d^2 >= (clamp x scene bounding-box diagonal)^2 in the geometry term. The
+         authors' choice, 0.05 x half the diagonal, is the default. (Default: 0.025)
+    """
+
+    #: XML name, used in messages.
+    plugin_name = "many-lights"
+
+    def __init__(self, props: mi.Properties) -> None:
+        # ADIntegrator reads max_depth/rr_depth itself; validate first so users get our message.
+        name = self.plugin_name
+        self.num_vpls = read_prop(props, name, "num_vpls", 100_000, int, 1, 50_000_000)
+        max_depth = read_prop(props, name, "max_depth", 8, int, 1, 64)
+        self.clamp = read_prop(props, name, "clamp", 0.025, float, 0.0, 1.0)
+        props["max_depth"] = max_depth
+        super().__init__(props)
+        self.max_depth = max_depth
+        self.last_stats: dict[str, Any] = {}
+        self.last_vpls = None
+        self.last_gather = None
+
+    # -- to be implemented by subclasses ---------------------------------------------------------
+    def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
+        """Estimate I(i) = sum_j A(i, j) for every gather point i (m values); fill ``stats``."""
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        """Subclass-specific part of :meth:`to_string`."""
+        return ""
+
+    # ---------------------------------------------------------------------------------------------
+    def to_string(self) -> str:
+        extra = self.describe()
+        return (f"{type(self).__name__}[num_vpls = {self.num_vpls}, max_depth = {self.max_depth}, "
+                f"clamp = {self.clamp}{', ' + extra if extra else ''}]")
+
+    def aov_names(self) -> list[str]:
+        return []
+
+    def render(self, scene: mi.Scene, sensor: int | mi.Sensor = 0, seed: int = 0, spp: int = 0,
+               develop: bool = True, evaluate: bool = True) -> mi.TensorXf:
+        check_variant()
+        if not develop:
+            raise LightsliceError(f"{self.plugin_name}: develop=False is not supported")
+        if isinstance(sensor, int):
+            sensor = scene.sensors()[sensor]
+        seed = int(seed[0] if hasattr(seed, "__len__") else seed)
+        film = sensor.film()
+        progress = Progress(self.plugin_name)
+        stats: dict[str, Any] = {"integrator": self.plugin_name}
+        times: dict[str, float] = {}
+        t_start = time.perf_counter()
+
+        with dr.suspend_grad():
+            sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
+            progress.update("gather points", 0.0)
+            t0 = time.perf_counter()
+            gp = sample_gather_points(self, scene, sensor, sampler, self.max_depth)
+            dr.sync_thread()
+            times["gather"] = time.perf_counter() - t0
+
+            if len(scene.emitters()) == 0:
+                warn(f"{self.plugin_name}: the scene has no emitters: the image is black")
+                vpls = None
+                value = gp.emission
+                stats.update(vpls=0)
+            else:
+                progress.update("VPLs", 0.0)
+                t0 = time.perf_counter()
+                vpls = generate_vpls(scene, self.num_vpls, self.max_depth, seed)
+                dr.sync_thread()
+                times["vpls"] = time.perf_counter() - t0
+                A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
+                A.progress = progress.update
+                estimate = self.solve(A, seed, stats)
+                value = gp.emission + estimate
+                stats.update(vpls=vpls.count, vpls_direct=vpls.n_direct, vpls_indirect=vpls.n_indirect,
+                             light_paths=vpls.light_paths, shadow_rays=A.stats.elements,
+                             kernel_seconds=A.stats.seconds,
+                             kernel_by_stage={k: {"elements": e, "seconds": s}
+                                              for k, (e, s) in A.stats.by_stage.items()})
+                for key, secs in stats.pop("times", {}).items():
+                    times[key] = secs
+
+            t0 = time.perf_counter()
+            block = film.create_block()
+            block.set_coalesce(block.coalesce() and spp >= 4)
+            ADIntegrator._splat_to_block(block, film, gp.pos, value=value, weight=1.0,
+                                         alpha=dr.select(gp.valid | (dr.max(gp.emission) > 0), 1.0, 0.0),
+                                         aovs=[], wavelengths=gp.wavelengths)
+            film.put_block(block)
+            image = film.develop()
+            dr.eval(image)
+            dr.sync_thread()
+            times["splat"] = time.perf_counter() - t0
+
+        progress.done()
+        size = film.crop_size()
+        pixels = int(size[0]) * int(size[1])
+        times["total"] = time.perf_counter() - t_start
+        stats.update(pixels=pixels, spp=spp, gather_points=gp.m, times=times)
+        if "shadow_rays" in stats:
+            stats["rays_per_pixel"] = stats["shadow_rays"] / pixels
+        self.last_stats = stats
+        self.last_vpls = vpls
+        self.last_gather = gp
+        return image

@@ -1,0 +1,32 @@
+"""``<integrator type="vpl">``: the brute-force many-lights reference."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mitsuba as mi
+
+from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.integrators.base import ManyLightsIntegrator
+
+
+class VPLIntegrator(ManyLightsIntegrator):
+    """Brute-force VPL rendering: the exact row sums I(i) = sum_j A(i, j) of the transport matrix.
+
+    Every gather point is connected to every VPL by a shadow ray (m x n elements, in bounded
+    chunks). This is the reference that the LightSlice, MRCS and lightcuts images are measured against:
+    they estimate exactly this image. The render seed seeds the VPLs.
+
+    .. pluginparameters::
+
+     * - num_vpls, max_depth, clamp
+       - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
+    """
+
+    plugin_name = "vpl"
+
+    def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
+        return A.row_sums(stage="brute force")
+
+
+mi.register_integrator("vpl", lambda props: VPLIntegrator(props))

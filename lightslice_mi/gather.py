@@ -1,0 +1,117 @@
+"""Stage 0a: gather points, the rows of the transport matrix A.
+
+Each camera sample (pixel x spp) becomes one gather point, i.e. one row of A. Camera rays come from
+the film with its reconstruction filter (:meth:`ADIntegrator.sample_rays`); they are followed through
+delta (smooth specular) surfaces, so that mirrors and glass show VPL-lit surfaces, until the first
+surface with a non-delta component. Emission seen along the way (directly visible lights, the
+environment, lights seen in mirrors) is recorded separately: it is not part of A.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+
+
+@dataclass
+class GatherPoints:
+    """m gather points (rows of A), one per camera sample.
+
+    Attributes:
+        si: the first non-delta surface interaction of each camera path (``si.wi`` points back along it).
+        bsdf: its BSDF.
+        throughput: camera-path weight, the product of the sensor weight and the delta-bounce BSDF weights
+            (zero where the path escaped or hit nothing non-delta). Row i of A is scaled by it.
+        emission: radiance of emitters seen along the camera path (already weighted); added to the image.
+        depth: number of delta bounces before the gather point (used to respect ``max_depth``).
+        valid: the path ended on a non-delta surface.
+        pos: film positions for splatting.
+        wavelengths: sampled wavelengths (unused in RGB variants, kept for ``block.put``).
+        spp: samples (gather points) per pixel.
+    """
+
+    si: mi.SurfaceInteraction3f
+    bsdf: mi.BSDFPtr
+    throughput: mi.Spectrum
+    emission: mi.Spectrum
+    depth: mi.UInt32
+    valid: mi.Bool
+    pos: mi.Vector2f
+    wavelengths: object
+    spp: int
+
+    @property
+    def m(self) -> int:
+        """Number of gather points (rows of A)."""
+        return dr.width(self.valid)
+
+
+def has_non_delta(bsdf: mi.BSDFPtr, active: mi.Bool) -> mi.Bool:
+    """True where the BSDF has a diffuse or glossy lobe, i.e. can receive light from a VPL."""
+    return mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & active
+
+
+def sample_gather_points(
+    integrator: mi.ad.integrators.common.ADIntegrator,
+    scene: mi.Scene,
+    sensor: mi.Sensor,
+    sampler: mi.Sampler,
+    max_depth: int,
+) -> GatherPoints:
+    """Trace camera rays to their gather points.
+
+    A gather point is reached after at most ``max_depth - 1`` delta bounces; paths that need more, or
+    that escape, are invalid (zero rows of A) but still carry the emission they saw.
+    """
+    ray, weight, pos = integrator.sample_rays(scene, sensor, sampler)
+    spp = sampler.sample_count()
+    width = dr.width(pos)
+
+    throughput = mi.Spectrum(weight)
+    emission = mi.Spectrum(0.0)
+    depth = mi.UInt32(0)
+    active = mi.Bool(True)
+    found = mi.Bool(False)
+    si_out = dr.zeros(mi.SurfaceInteraction3f, width)
+    bsdf_out = dr.zeros(mi.BSDFPtr, width)
+    ctx = mi.BSDFContext()
+
+    # A short Python loop: max_depth is small and each bounce is one fused wavefront kernel.
+    for bounce in range(max(max_depth, 1)):
+        si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=(bounce == 0), active=active)
+        emitter = si.emitter(scene, active)
+        # Path length bounce+1 must not exceed max_depth (Mitsuba's convention: 1 = visible emitters only).
+        emission += dr.select(active, throughput * emitter.eval(si, active), 0.0)
+        hit = active & si.is_valid()
+        bsdf = si.bsdf(ray)
+        gather_here = has_non_delta(bsdf, hit) & (bounce + 2 <= max_depth)
+        si_out = dr.select(gather_here, si, si_out)
+        bsdf_out = dr.select(gather_here, bsdf, bsdf_out)
+        found |= gather_here
+        active = hit & ~has_non_delta(bsdf, hit) & (bounce + 2 <= max_depth)
+        if bounce + 1 >= max_depth:
+            break
+        bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active), active)
+        throughput = dr.select(active, throughput * bsdf_weight, throughput)
+        active &= dr.any(throughput != 0.0)
+        ray = si.spawn_ray(si.to_world(bs.wo))
+        depth = dr.select(active, depth + 1, depth)
+        dr.schedule(si_out, bsdf_out, throughput, emission, depth, active, found, ray)
+        if not dr.any(active):
+            break
+
+    throughput = dr.select(found, throughput, 0.0)
+    dr.eval(si_out, bsdf_out, throughput, emission, depth, found, pos)
+    return GatherPoints(
+        si=si_out,
+        bsdf=bsdf_out,
+        throughput=throughput,
+        emission=emission,
+        depth=depth,
+        valid=found,
+        pos=pos,
+        wavelengths=ray.wavelengths,
+        spp=spp,
+    )

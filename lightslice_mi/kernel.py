@@ -1,0 +1,217 @@
+"""Stage 0c: the matrix-element kernel A(i, j), shared by every integrator.
+
+    A(i, j) = beta_i  f_i(w_o, w_ij) |n_i . w_ij|  G(i, j)  E_j(-w_ij)  V(i, j)
+
+with beta_i the camera-path weight of gather point i, f_i its BSDF (Mitsuba's ``eval`` includes the
+cosine), G the clamped geometry term 1 / max(d^2, d_min^2) (1 for directional VPLs), E_j the VPL's
+emission towards the gather point (:class:`~lightslice_mi.vpl.VPLKind`) and V a shadow ray.
+d_min = ``clamp`` x scene bounding-box diagonal: clamping bounds the 1/d^2 spike next to VPLs at the
+price of some lost energy in corners (measured in the README).
+
+The kernel is evaluated symbolically for arbitrary (row, column) index arrays, and
+:meth:`TransportMatrix.accumulate` drives it in chunks of at most ``chunk`` elements, each chunk one
+fused kernel (index arithmetic, gathers, BSDF calls, shadow ray and per-row reduction), so memory stays
+bounded whatever m x n.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .gather import GatherPoints
+from .vpl import VPLKind, VPLs
+
+#: Default number of matrix elements per fused kernel launch.
+DEFAULT_CHUNK = 1 << 23
+
+PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
+
+
+@dataclass
+class ElementStats:
+    """Counters of the work done by the kernel (elements = shadow rays requested)."""
+
+    elements: int = 0
+    launches: int = 0
+    seconds: float = 0.0
+    by_stage: dict = field(default_factory=dict)
+
+    def add(self, stage: str, elements: int, seconds: float) -> None:
+        self.elements += elements
+        self.launches += 1
+        self.seconds += seconds
+        e, s = self.by_stage.get(stage, (0, 0.0))
+        self.by_stage[stage] = (e + elements, s + seconds)
+
+
+class TransportMatrix:
+    """The m x n transport matrix A of a scene, gather points x VPLs, evaluated lazily.
+
+    Args:
+        scene: the Mitsuba scene (for shadow rays).
+        gp: gather points (rows).
+        vpls: virtual point lights (columns).
+        clamp: distance clamp as a fraction of the scene's bounding-box diagonal.
+        max_depth: longest path length; elements whose path would be longer are zero.
+        chunk: elements per fused kernel launch.
+    """
+
+    def __init__(self, scene: mi.Scene, gp: GatherPoints, vpls: VPLs, clamp: float, max_depth: int,
+                 chunk: int = DEFAULT_CHUNK) -> None:
+        self.scene = scene
+        self.gp = gp
+        self.vpls = vpls
+        self.max_depth = max_depth
+        bbox = scene.bbox()
+        self.diagonal = float(dr.norm(bbox.extents())) if bbox.valid() else 1.0
+        self.d_min = clamp * self.diagonal
+        self.chunk = int(chunk)
+        self.stats = ElementStats()
+        self.progress: Callable[[str, float], None] | None = None
+
+    @property
+    def m(self) -> int:
+        return self.gp.m
+
+    @property
+    def n(self) -> int:
+        return self.vpls.count
+
+    # ------------------------------------------------------------------------------------------
+    def element(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True,
+                visibility: bool = True, bsdf: bool = True) -> mi.Spectrum:
+        """A(i, j) for index arrays i, j (symbolic; nothing is evaluated here).
+
+        ``visibility=False`` drops V (used by lightcuts' bounds), ``bsdf=False`` replaces the gather
+        point's BSDF by its cosine |n_i . w| alone.
+        """
+        gp, vp = self.gp, self.vpls
+        active = mi.Bool(active) & dr.gather(mi.Bool, gp.valid, i, active)
+        si = dr.gather(mi.SurfaceInteraction3f, gp.si, i, active)
+        beta = dr.gather(mi.Spectrum, gp.throughput, i, active)
+        g_depth = dr.gather(mi.UInt32, gp.depth, i, active)
+
+        kind = dr.gather(mi.UInt32, vp.kind, j, active)
+        p = dr.gather(mi.Point3f, vp.p, j, active)
+        nv = dr.gather(mi.Vector3f, vp.n, j, active)
+        intensity = dr.gather(mi.Spectrum, vp.intensity, j, active)
+        v_depth = dr.gather(mi.UInt32, vp.depth, j, active)
+        active &= (v_depth + g_depth + 2) <= self.max_depth
+
+        is_dir = kind == VPLKind.DIRECTIONAL
+        d = p - si.p
+        dist2 = dr.squared_norm(d)
+        w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
+        geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, self.d_min * self.d_min)))
+
+        # Emission of the VPL towards the gather point (direction -w).
+        cos_l = -dr.dot(nv, w)
+        emit = dr.select(kind == VPLKind.SURFACE, dr.maximum(cos_l, 0.0), 1.0) * intensity
+
+        is_ind = active & (kind == VPLKind.INDIRECT)
+        vsi = dr.gather(mi.SurfaceInteraction3f, vp.si, j, is_ind)
+        vbsdf = dr.gather(mi.BSDFPtr, vp.bsdf, j, is_ind)
+        ctx_imp = mi.BSDFContext(mi.TransportMode.Importance)
+        f_vpl = vbsdf.eval(ctx_imp, vsi, vsi.to_local(-w), is_ind)
+        emit = dr.select(is_ind, emit * f_vpl, emit)
+
+        is_point = active & (kind == VPLKind.POINT)
+        emitter = dr.gather(mi.EmitterPtr, vp.emitter, j, is_point)
+        ds, spec = emitter.sample_direction(mi.Interaction3f(si), mi.Point2f(0.5), is_point)
+        # sample_direction returns I / d^2 (with a spot's falloff): undo 1/d^2, the clamp applies it.
+        emit = dr.select(is_point, emit * spec * dr.square(ds.dist), emit)
+
+        active &= dr.any(emit > 0.0)
+        if bsdf:
+            gbsdf = dr.gather(mi.BSDFPtr, gp.bsdf, i, active)
+            f = gbsdf.eval(mi.BSDFContext(), si, si.to_local(w), active)
+        else:
+            f = mi.Spectrum(dr.abs(dr.dot(si.n, w)))
+        value = beta * f * emit * geom
+        active &= dr.any(value > 0.0)
+        if visibility:
+            ray = dr.select(is_dir, si.spawn_ray(w), si.spawn_ray_to(p))
+            active &= ~self.scene.ray_test(ray, active)
+        return dr.select(active, value, 0.0)
+
+    # ------------------------------------------------------------------------------------------
+    def accumulate(self, cols_per_row: int, pairs: PairFn, rows: int | None = None,
+                   stage: str = "elements", out: mi.Spectrum | None = None) -> mi.Spectrum:
+        """sum_k w(i, k) A(i, j(i, k)) for every row i < ``rows``, k < ``cols_per_row``.
+
+        ``pairs(i, k) -> (j, w, active)`` maps (row, slot) index arrays to the column, a weight and a
+        mask: e.g. k itself for the brute-force row sum, or a slice's k-th cluster representative.
+        Work is tiled into (row block x slot block) chunks of at most ``self.chunk`` elements; offsets
+        are opaque so every chunk reuses one compiled kernel.
+        """
+        rows = self.m if rows is None else rows
+        out = dr.zeros(mi.Spectrum, rows) if out is None else out
+        if rows == 0 or cols_per_row == 0:
+            return out
+        nk = min(cols_per_row, self.chunk)
+        nr = max(1, min(rows, self.chunk // nk))
+        total = rows * cols_per_row
+        done = 0
+        t0 = time.perf_counter()
+        for r0 in range(0, rows, nr):
+            cur_r = min(nr, rows - r0)
+            for k0 in range(0, cols_per_row, nk):
+                cur_k = min(nk, cols_per_row - k0)
+                idx = dr.arange(mi.UInt32, cur_r * cur_k)
+                local_i = idx // dr.opaque(mi.UInt32, cur_k)
+                i = local_i + dr.opaque(mi.UInt32, r0)
+                k = idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
+                j, w, act = pairs(i, k)
+                value = self.element(i, j, act) * w
+                summed = dr.block_reduce(dr.ReduceOp.Add, value, cur_k, mode="symbolic") \
+                    if cur_k > 1 else value
+                target = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
+                dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
+                dr.eval(out)
+                done += cur_r * cur_k
+                if self.progress is not None:
+                    self.progress(stage, done / total)
+        dr.sync_thread()
+        self.stats.add(stage, total, time.perf_counter() - t0)
+        return out
+
+    def row_sums(self, stage: str = "brute force") -> mi.Spectrum:
+        """Exact I(i) = sum_j A(i, j) for all rows (the reference)."""
+        n = self.n
+
+        def pairs(i, k):
+            return k, mi.Float(1.0), k < n
+
+        return self.accumulate(n, pairs, stage=stage)
+
+    def rows(self, row_idx: mi.UInt32, stage: str = "rows", bsdf: bool = True) -> np.ndarray:
+        """Full rows A(row_idx, :) as a float32 array of shape (r, n, C), C = 3 (RGB) or 1 (mono)."""
+        r, n = dr.width(row_idx), self.n
+        channels = dr.size_v(mi.Spectrum)
+        out = np.zeros((r, n, channels), dtype=np.float32)
+        if r == 0 or n == 0:
+            return out
+        nk = min(n, self.chunk)
+        nr = max(1, min(r, self.chunk // nk))
+        t0 = time.perf_counter()
+        for r0 in range(0, r, nr):
+            cur_r = min(nr, r - r0)
+            for k0 in range(0, n, nk):
+                cur_k = min(nk, n - k0)
+                idx = dr.arange(mi.UInt32, cur_r * cur_k)
+                local_i = idx // dr.opaque(mi.UInt32, cur_k)
+                i = dr.gather(mi.UInt32, row_idx, local_i + dr.opaque(mi.UInt32, r0))
+                j = idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
+                value = self.element(i, j, True, bsdf=bsdf)
+                dr.eval(value)
+                out[r0:r0 + cur_r, k0:k0 + cur_k, :] = np.asarray(value).T.reshape(cur_r, cur_k, channels)
+                if self.progress is not None:
+                    self.progress(stage, (r0 + cur_r) / r)
+        self.stats.add(stage, r * n, time.perf_counter() - t0)
+        return out
