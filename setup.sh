@@ -45,23 +45,19 @@ if [[ "${1:-}" == "--print-libllvm" ]]; then
     exit
 fi
 
-# Run a command as root: directly, through sudo, or print it and fail.
-as_root() {
-    if [[ "$(id -u)" == 0 ]]; then
-        "$@"
-    elif command -v sudo >/dev/null 2>&1; then
-        sudo "$@"
-    else
-        die "need root to run: $* -- run it as root, then re-run ./setup.sh"
-    fi
-}
-
+# apt-get install as root: directly, through sudo, or print the exact command and fail.
 apt_install() {
+    local cmd="apt-get update && apt-get install -y $*"
     command -v apt-get >/dev/null 2>&1 ||
-        die "no apt-get on this system: install $* with your package manager, then re-run ./setup.sh"
-    say "installing $* (apt-get)"
-    as_root apt-get update -qq
-    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
+        die "no apt-get on this system: install $* (or another libLLVM >= 17) with your package manager, then re-run ./setup.sh"
+    local sudo=()
+    if [[ "$(id -u)" != 0 ]]; then
+        command -v sudo >/dev/null 2>&1 || die "not root and no sudo: run as root:  $cmd  then re-run ./setup.sh"
+        sudo=(sudo)
+    fi
+    say "installing $*:  ${sudo[*]:+${sudo[*]} }$cmd"
+    "${sudo[@]}" apt-get update -qq
+    "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
 }
 
 # 1. Python >= 3.10

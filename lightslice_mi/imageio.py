@@ -40,7 +40,9 @@ def as_rgb(img, name: str = "image", dtype=np.float32) -> np.ndarray:
     if arr.ndim == 2:
         arr = arr[:, :, None]
     if arr.ndim != 3 or arr.shape[2] not in (1, 3, 4) or arr.shape[0] == 0 or arr.shape[1] == 0:
-        raise LightsliceError(f"{name}: expected an H x W x 3 (or x 4 with alpha) image, got shape {arr.shape}")
+        raise LightsliceError(
+            f"{name}: expected an H x W x 3 (or x 4 with alpha) image, got shape {arr.shape}"
+        )
     if arr.shape[2] == 1:
         arr = np.repeat(arr, 3, axis=2)
     return arr[:, :, :3]

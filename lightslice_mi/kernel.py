@@ -73,6 +73,9 @@ class TransportMatrix:
         self.d_min = clamp * self.diagonal
         self.chunk = int(chunk)
         self.stats = ElementStats()
+        kinds = set(np.unique(np.asarray(vpls.kind)).tolist()) if vpls.count else set()
+        self.has_indirect = VPLKind.INDIRECT in kinds
+        self.has_point = VPLKind.POINT in kinds
         self.progress: Callable[[str, float], None] | None = None
 
     @property
@@ -114,19 +117,13 @@ class TransportMatrix:
         cos_l = -dr.dot(nv, w)
         emit = dr.select(kind == VPLKind.SURFACE, dr.maximum(cos_l, 0.0), 1.0) * intensity
 
+        # Skip the VPL-side virtual calls entirely when no VPL needs them (a masked vcall still costs).
         is_ind = active & (kind == VPLKind.INDIRECT)
-        vsi = dr.gather(mi.SurfaceInteraction3f, vp.si, j, is_ind)
-        vbsdf = dr.gather(mi.BSDFPtr, vp.bsdf, j, is_ind)
-        ctx_imp = mi.BSDFContext(mi.TransportMode.Importance)
-        f_vpl = vbsdf.eval(ctx_imp, vsi, vsi.to_local(-w), is_ind)
-        emit = dr.select(is_ind, emit * f_vpl, emit)
-
+        if self.has_indirect:
+            emit = dr.select(is_ind, emit * self._vpl_bsdf(j, w, is_ind), emit)
         is_point = active & (kind == VPLKind.POINT)
-        emitter = dr.gather(mi.EmitterPtr, vp.emitter, j, is_point)
-        ds, spec = emitter.sample_direction(mi.Interaction3f(si), mi.Point2f(0.5), is_point)
-        # sample_direction returns I / d^2 (with a spot's falloff): undo 1/d^2, the clamp applies it.
-        emit = dr.select(is_point, emit * spec * dr.square(ds.dist), emit)
-
+        if self.has_point:
+            emit = dr.select(is_point, emit * self._point_emission(si, j, is_point), emit)
         active &= dr.any(emit > 0.0)
         if bsdf:
             gbsdf = dr.gather(mi.BSDFPtr, gp.bsdf, i, active)
@@ -139,6 +136,20 @@ class TransportMatrix:
             ray = dr.select(is_dir, si.spawn_ray(w), si.spawn_ray_to(p))
             active &= ~self.scene.ray_test(ray, active)
         return dr.select(active, value, 0.0)
+
+    def _vpl_bsdf(self, j: mi.UInt32, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
+        """f_s(w_i, -w) |cos| of INDIRECT VPLs, in importance mode (the VPL is a light-path vertex)."""
+        vsi = dr.gather(mi.SurfaceInteraction3f, self.vpls.si, j, active)
+        vbsdf = dr.gather(mi.BSDFPtr, self.vpls.bsdf, j, active)
+        ctx = mi.BSDFContext(mi.TransportMode.Importance)
+        return vbsdf.eval(ctx, vsi, vsi.to_local(-w), active)
+
+    def _point_emission(self, si: mi.SurfaceInteraction3f, j: mi.UInt32, active: mi.Bool) -> mi.Spectrum:
+        """Radiant intensity of POINT VPLs towards si (a spot's falloff included), without 1/d^2."""
+        emitter = dr.gather(mi.EmitterPtr, self.vpls.emitter, j, active)
+        ds, spec = emitter.sample_direction(mi.Interaction3f(si), mi.Point2f(0.5), active)
+        # sample_direction returns I / d^2: undo 1/d^2, the clamped geometry term applies it.
+        return spec * dr.square(ds.dist)
 
     # ------------------------------------------------------------------------------------------
     def accumulate(self, cols_per_row: int, pairs: PairFn, rows: int | None = None,

@@ -8,6 +8,8 @@ mean radiances (a quick bias check for VPL normalisation). Every function accept
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from .errors import LightsliceError
@@ -74,7 +76,7 @@ def relative_error_map(img, ref, floor: float | None = None) -> np.ndarray:
 
 
 def avg_relative_error(img, ref, floor: float | None = None) -> float:
-    """Average per-pixel relative error (the paper's "avg. relative error"): mean of :func:`relative_error_map`."""
+    """The paper's "avg. relative error" (per pixel): the mean of :func:`relative_error_map`."""
     return float(np.mean(relative_error_map(img, ref, floor)))
 
 
@@ -106,7 +108,10 @@ def ciede2000(img, ref, exposure: float = 0.0) -> float:
     Both images are scaled by 2^exposure, clipped and sRGB-encoded (as for display), then converted
     sRGB -> XYZ -> CIE L*a*b* (D65) with colour-science and compared with Delta E 2000.
     """
-    import colour
+    with warnings.catch_warnings():
+        # colour-science warns at import that optional SciPy features are missing; none are used here
+        warnings.filterwarnings("ignore", message=".*SciPy.*")
+        import colour
 
     a, b = _pair(img, ref)
     labs = [colour.XYZ_to_Lab(colour.sRGB_to_XYZ(_srgb_float(x, exposure))) for x in (a, b)]
@@ -114,7 +119,7 @@ def ciede2000(img, ref, exposure: float = 0.0) -> float:
 
 
 def mean_radiance_ratio(img, ref) -> float:
-    """mean(img) / mean(ref) over all pixels and channels; 1 for an unbiased estimate (NaN if ref is black)."""
+    """mean(img) / mean(ref) over pixels and channels: 1 for an unbiased estimate, NaN if ref is black."""
     a, b = _pair(img, ref)
     mean_ref = float(np.mean(b))
     return float(np.mean(a)) / mean_ref if mean_ref != 0.0 else float("nan")

@@ -336,7 +336,11 @@ def test_setup_sh_print_libllvm_uses_selection(tmp_path):
     lib = fake_elf(tmp_path / "libLLVM-18.so")
     env = dict(os.environ, DRJIT_LIBLLVM_PATH=str(lib), PYTHON=sys.executable, VENV=str(tmp_path / "novenv"))
     r = subprocess.run(
-        ["bash", str(ROOT / "setup.sh"), "--print-libllvm"], env=env, capture_output=True, text=True, timeout=60
+        ["bash", str(ROOT / "setup.sh"), "--print-libllvm"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(lib)
