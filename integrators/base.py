@@ -27,7 +27,7 @@ _MISSING = object()
 def read_prop(props: mi.Properties, plugin: str, name: str, default: Any, kind: type,
               minimum: float | None = None, maximum: float | None = None, min_inclusive: bool = True) -> Any:
     """Read and validate one plugin property; raise a one-line :class:`LightsliceError` if bad."""
-    value = props[name] if props.has_property(name) else _MISSING
+    value = props[name] if name in props else _MISSING
     if value is _MISSING:
         value = default
     elif kind is int:
@@ -67,7 +67,8 @@ class ManyLightsIntegrator(ADIntegrator):
      * - clamp
        - |float|
        - Distance clamp: d^2 >= (clamp x scene bounding-box diagonal)^2 in the geometry term. The
-         authors' choice, 0.05 x half the diagonal, is the default. (Default: 0.025)
+         authors use 0.025 (0.05 x half the diagonal), which darkens Sponza by 4.5 %; the default
+         loses 1.9 % there and 0.3 % in the Cornell box (README, "Clamping"). (Default: 0.005)
     """
 
     #: XML name, used in messages.
@@ -78,7 +79,7 @@ class ManyLightsIntegrator(ADIntegrator):
         name = self.plugin_name
         self.num_vpls = read_prop(props, name, "num_vpls", 100_000, int, 1, 50_000_000)
         max_depth = read_prop(props, name, "max_depth", 8, int, 1, 64)
-        self.clamp = read_prop(props, name, "clamp", 0.025, float, 0.0, 1.0)
+        self.clamp = read_prop(props, name, "clamp", 0.005, float, 0.0, 1.0)
         props["max_depth"] = max_depth
         super().__init__(props)
         self.max_depth = max_depth

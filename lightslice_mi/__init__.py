@@ -14,9 +14,13 @@ from __future__ import annotations
 
 import importlib
 
-from ._llvm import select_libllvm
+from ._llvm import LightsliceLLVMError, select_libllvm
 
-select_libllvm()
+try:
+    select_libllvm()
+except LightsliceLLVMError as _exc:
+    # Stop with the one actionable line instead of a traceback (or, worse, an LLVM abort later).
+    raise SystemExit(str(_exc)) from None
 
 import mitsuba as mi  # noqa: E402
 

@@ -97,8 +97,11 @@ def render_command(args: argparse.Namespace) -> int:
     spp = args.spp or sensor.sampler().sample_count()
 
     t0 = time.perf_counter()
-    image = integrator.render(scene, sensor=0, seed=args.seed, spp=spp) \
-        if hasattr(integrator, "last_stats") else mi.render(scene, integrator=integrator, seed=args.seed, spp=spp)
+    if hasattr(integrator, "last_stats"):
+        # Our integrators: call render() directly so errors are not masked by mi.render's dr.custom.
+        image = integrator.render(scene, sensor=0, seed=args.seed, spp=spp)
+    else:
+        image = mi.render(scene, integrator=integrator, seed=args.seed, spp=spp)
     img = np.array(image)[..., :3]
     seconds = time.perf_counter() - t0
 
@@ -121,7 +124,8 @@ def render_command(args: argparse.Namespace) -> int:
     with open(out.with_suffix(".json"), "w") as fh:
         json.dump(stats, fh, indent=2, default=_jsonable)
     if not args.quiet:
-        print(f"wrote {out} ({seconds:.2f} s) + {out.with_suffix('.png').name}, {out.with_suffix('.json').name}")
+        png, js = out.with_suffix(".png").name, out.with_suffix(".json").name
+        print(f"wrote {out} ({seconds:.2f} s) + {png}, {js}")
     return 0
 
 

@@ -25,7 +25,7 @@ MITSUBA_INTEGRATORS = ("path", "direct", "volpath", "aov", "depth", "ptracer")
 
 
 def declared_parameters(path: str | os.PathLike) -> dict[str, str]:
-    """The ``<default name=... value=...>`` parameters a scene file declares (checks the XML is well formed)."""
+    """The ``<default name=... value=...>`` parameters of a scene file (and check it is well-formed XML)."""
     path = Path(path)
     if not path.is_file():
         raise LightsliceError(f"scene file not found: {path}")

@@ -103,7 +103,8 @@ def split_budget(num_vpls: int, max_depth: int) -> tuple[int, int]:
 def _rng(seed: int, size: int, stream: int) -> mi.PCG32:
     """Independent PCG32 streams: one per lane, a different sequence per (seed, stream)."""
     state = (seed * 0x9E3779B97F4A7C15 + stream * 0xD1B54A32D192ED03) & 0xFFFFFFFFFFFFFFFF
-    return mi.PCG32(size, initstate=mi.UInt64(state), initseq=dr.arange(mi.UInt64, size) + mi.UInt64(stream << 40))
+    seq = dr.arange(mi.UInt64, size) + mi.UInt64(stream << 40)
+    return mi.PCG32(size, initstate=mi.UInt64(state), initseq=seq)
 
 
 def _emitter_kinds(scene: mi.Scene) -> mi.UInt32:
