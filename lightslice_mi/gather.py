@@ -27,6 +27,7 @@ class GatherPoints:
         emission: radiance of emitters seen along the camera path (already weighted); added to the image.
         depth: number of delta bounces before the gather point (used to respect ``max_depth``).
         valid: the path ended on a non-delta surface.
+        lambert, f0: the gather BSDF is Lambertian there with response f0 (:func:`lambertian_probe`).
         pos: film positions for splatting.
         wavelengths: sampled wavelengths (unused in RGB variants, kept for ``block.put``).
         spp: samples (gather points) per pixel.
@@ -38,6 +39,8 @@ class GatherPoints:
     emission: mi.Spectrum
     depth: mi.UInt32
     valid: mi.Bool
+    lambert: mi.Bool
+    f0: mi.Spectrum
     pos: mi.Vector2f
     wavelengths: object
     spp: int
@@ -46,6 +49,26 @@ class GatherPoints:
     def m(self) -> int:
         """Number of gather points (rows of A)."""
         return dr.width(self.valid)
+
+
+def lambertian_probe(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, ctx: mi.BSDFContext,
+                     active: mi.Bool) -> tuple[mi.Bool, mi.Spectrum]:
+    """Detect, per lane, a BSDF that behaves as a Lambertian lobe around ``si.sh_frame``.
+
+    Returns (lambertian, f0) with f0 = f(w_i, n) |cos| at the shading normal on the side of w_i, so
+    that f(w_i, w) |cos| = f0 max(0, cos(w) sign(cos w_i)) for every direction w. Three probe
+    directions must match that law to 1e-4: glossy lobes, normal maps and other frame-perturbing
+    wrappers fail it and keep the exact BSDF call in the matrix kernel. This saves a virtual call per
+    matrix element on the (typically most) diffuse rows and columns.
+    """
+    side = dr.select(mi.Frame3f.cos_theta(si.wi) >= 0, 1.0, -1.0)
+    probes = [(0.0, 0.0, 1.0), (0.8660254, 0.0, 0.5), (0.0, -0.6, 0.8), (-0.28, 0.96 * 0.5, 0.96 * 0.8660254)]
+    f0 = bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.0, side), active)
+    ok = active & (dr.max(f0) > 0.0)
+    for x, y, z in probes[1:]:
+        f = bsdf.eval(ctx, si, mi.Vector3f(x, y, z * side), active)
+        ok &= dr.all(dr.abs(f - f0 * z) <= 1e-4 * dr.max(f0) + 1e-12)
+    return ok, dr.select(ok, f0, 0.0)
 
 
 def has_non_delta(bsdf: mi.BSDFPtr, active: mi.Bool) -> mi.Bool:
@@ -103,7 +126,8 @@ def sample_gather_points(
             break
 
     throughput = dr.select(found, throughput, 0.0)
-    dr.eval(si_out, bsdf_out, throughput, emission, depth, found, pos)
+    lambert, f0 = lambertian_probe(bsdf_out, si_out, ctx, found)
+    dr.eval(si_out, bsdf_out, throughput, emission, depth, found, pos, lambert, f0)
     return GatherPoints(
         si=si_out,
         bsdf=bsdf_out,
@@ -111,6 +135,8 @@ def sample_gather_points(
         emission=emission,
         depth=depth,
         valid=found,
+        lambert=lambert,
+        f0=f0,
         pos=pos,
         wavelengths=ray.wavelengths,
         spp=spp,

@@ -50,6 +50,12 @@ class ElementStats:
         self.by_stage[stage] = (e + elements, s + seconds)
 
 
+def _side_normal(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
+    """Shading normal flipped to the side w_i lies on (what a two-sided Lambertian lobe faces)."""
+    side = dr.select(mi.Frame3f.cos_theta(si.wi) >= 0, 1.0, -1.0)
+    return mi.Vector3f(si.sh_frame.n) * side
+
+
 class TransportMatrix:
     """The m x n transport matrix A of a scene, gather points x VPLs, evaluated lazily.
 
@@ -76,6 +82,10 @@ class TransportMatrix:
         kinds = set(np.unique(np.asarray(vpls.kind)).tolist()) if vpls.count else set()
         self.has_indirect = VPLKind.INDIRECT in kinds
         self.has_point = VPLKind.POINT in kinds
+        # Shading normals on the side of w_i, for the closed-form Lambertian BSDFs.
+        self._gp_ns = _side_normal(gp.si)
+        self._vp_ns = _side_normal(vpls.si)
+        dr.eval(self._gp_ns, self._vp_ns)
         self.progress: Callable[[str, float], None] | None = None
 
     @property
@@ -96,7 +106,11 @@ class TransportMatrix:
         """
         gp, vp = self.gp, self.vpls
         active = mi.Bool(active) & dr.gather(mi.Bool, gp.valid, i, active)
-        si = dr.gather(mi.SurfaceInteraction3f, gp.si, i, active)
+        # A light interaction (position + geometric normal) is all the shadow ray needs; the full
+        # SurfaceInteraction is only gathered for non-Lambertian gather points (BSDF call).
+        it = dr.zeros(mi.SurfaceInteraction3f)
+        it.p = dr.gather(mi.Point3f, gp.si.p, i, active)
+        it.n = dr.gather(mi.Normal3f, gp.si.n, i, active)
         beta = dr.gather(mi.Spectrum, gp.throughput, i, active)
         g_depth = dr.gather(mi.UInt32, gp.depth, i, active)
 
@@ -108,7 +122,7 @@ class TransportMatrix:
         active &= (v_depth + g_depth + 2) <= self.max_depth
 
         is_dir = kind == VPLKind.DIRECTIONAL
-        d = p - si.p
+        d = p - it.p
         dist2 = dr.squared_norm(d)
         w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
         geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, self.d_min * self.d_min)))
@@ -123,31 +137,48 @@ class TransportMatrix:
             emit = dr.select(is_ind, emit * self._vpl_bsdf(j, w, is_ind), emit)
         is_point = active & (kind == VPLKind.POINT)
         if self.has_point:
-            emit = dr.select(is_point, emit * self._point_emission(si, j, is_point), emit)
+            emit = dr.select(is_point, emit * self._point_emission(it, j, is_point), emit)
         active &= dr.any(emit > 0.0)
         if bsdf:
-            gbsdf = dr.gather(mi.BSDFPtr, gp.bsdf, i, active)
-            f = gbsdf.eval(mi.BSDFContext(), si, si.to_local(w), active)
+            f = self._gather_bsdf(i, w, active)
         else:
-            f = mi.Spectrum(dr.abs(dr.dot(si.n, w)))
+            f = mi.Spectrum(dr.abs(dr.dot(it.n, w)))
         value = beta * f * emit * geom
         active &= dr.any(value > 0.0)
         if visibility:
-            ray = dr.select(is_dir, si.spawn_ray(w), si.spawn_ray_to(p))
+            ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
             active &= ~self.scene.ray_test(ray, active)
         return dr.select(active, value, 0.0)
 
+    def _gather_bsdf(self, i: mi.UInt32, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
+        """f_i(w_o, w) |cos| at gather point i: closed form where Lambertian, else the BSDF call."""
+        gp = self.gp
+        lambert = dr.gather(mi.Bool, gp.lambert, i, active)
+        lam = active & lambert
+        f_lambert = dr.gather(mi.Spectrum, gp.f0, i, lam) * \
+            dr.maximum(dr.dot(dr.gather(mi.Vector3f, self._gp_ns, i, lam), w), 0.0)
+        exact = active & ~lambert
+        si = dr.gather(mi.SurfaceInteraction3f, gp.si, i, exact)
+        gbsdf = dr.gather(mi.BSDFPtr, gp.bsdf, i, exact)
+        return dr.select(lambert, f_lambert, gbsdf.eval(mi.BSDFContext(), si, si.to_local(w), exact))
+
     def _vpl_bsdf(self, j: mi.UInt32, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
         """f_s(w_i, -w) |cos| of INDIRECT VPLs, in importance mode (the VPL is a light-path vertex)."""
-        vsi = dr.gather(mi.SurfaceInteraction3f, self.vpls.si, j, active)
-        vbsdf = dr.gather(mi.BSDFPtr, self.vpls.bsdf, j, active)
+        vp = self.vpls
+        lambert = dr.gather(mi.Bool, vp.lambert, j, active)
+        lam = active & lambert
+        f_lambert = dr.gather(mi.Spectrum, vp.f0, j, lam) * \
+            dr.maximum(-dr.dot(dr.gather(mi.Vector3f, self._vp_ns, j, lam), w), 0.0)
+        exact = active & ~lambert
+        vsi = dr.gather(mi.SurfaceInteraction3f, vp.si, j, exact)
+        vbsdf = dr.gather(mi.BSDFPtr, vp.bsdf, j, exact)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
-        return vbsdf.eval(ctx, vsi, vsi.to_local(-w), active)
+        return dr.select(lambert, f_lambert, vbsdf.eval(ctx, vsi, vsi.to_local(-w), exact))
 
-    def _point_emission(self, si: mi.SurfaceInteraction3f, j: mi.UInt32, active: mi.Bool) -> mi.Spectrum:
-        """Radiant intensity of POINT VPLs towards si (a spot's falloff included), without 1/d^2."""
+    def _point_emission(self, it: mi.SurfaceInteraction3f, j: mi.UInt32, active: mi.Bool) -> mi.Spectrum:
+        """Radiant intensity of POINT VPLs towards ``it`` (a spot's falloff included), without 1/d^2."""
         emitter = dr.gather(mi.EmitterPtr, self.vpls.emitter, j, active)
-        ds, spec = emitter.sample_direction(mi.Interaction3f(si), mi.Point2f(0.5), active)
+        ds, spec = emitter.sample_direction(mi.Interaction3f(it), mi.Point2f(0.5), active)
         # sample_direction returns I / d^2: undo 1/d^2, the clamped geometry term applies it.
         return spec * dr.square(ds.dist)
 

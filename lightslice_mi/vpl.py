@@ -38,6 +38,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .gather import lambertian_probe
+
 
 class VPLKind:
     """How a VPL emits towards a receiver (plain ints: Dr.Jit compares arrays with ints, not enums)."""
@@ -61,6 +63,8 @@ class VPLs:
         si: surface interaction of INDIRECT VPLs (``si.wi`` points to the previous path vertex).
         bsdf: BSDF of INDIRECT VPLs (null otherwise).
         emitter: emitter of POINT VPLs (null otherwise).
+        lambert, f0: INDIRECT VPL whose BSDF is Lambertian, with its response (importance mode); see
+            :func:`lightslice_mi.gather.lambertian_probe`.
     """
 
     kind: mi.UInt32
@@ -71,6 +75,8 @@ class VPLs:
     si: mi.SurfaceInteraction3f
     bsdf: mi.BSDFPtr
     emitter: mi.EmitterPtr
+    lambert: mi.Bool
+    f0: mi.Spectrum
     n_direct: int = 0
     n_indirect: int = 0
     light_paths: int = 0
@@ -171,6 +177,8 @@ def sample_direct_vpls(scene: mi.Scene, count: int, seed: int) -> dict:
         "si": dr.zeros(mi.SurfaceInteraction3f, count),
         "bsdf": dr.zeros(mi.BSDFPtr, count),
         "emitter": dr.select(is_point, emitter, dr.zeros(mi.EmitterPtr, count)),
+        "lambert": dr.zeros(mi.Bool, count),
+        "f0": dr.zeros(mi.Spectrum, count),
     }
 
 
@@ -249,6 +257,7 @@ def sample_indirect_vpls(scene: mi.Scene, count: int, max_depth: int, seed: int)
         si, bsdf, beta, depth = (dr.gather(type(x), x, sel) for x in (si, bsdf, beta, depth))
         weight *= deposited / count
     n = dr.width(depth)
+    lambert, f0 = lambertian_probe(bsdf, si, mi.BSDFContext(mi.TransportMode.Importance), mi.Bool(True))
     return {
         "kind": dr.full(mi.UInt32, VPLKind.INDIRECT, n),
         "p": mi.Point3f(si.p),
@@ -258,6 +267,8 @@ def sample_indirect_vpls(scene: mi.Scene, count: int, max_depth: int, seed: int)
         "si": si,
         "bsdf": bsdf,
         "emitter": dr.zeros(mi.EmitterPtr, n),
+        "lambert": lambert,
+        "f0": f0,
     }, paths
 
 

@@ -1,0 +1,1 @@
+"""Benchmarks of lightslice-mi: ``python -m benchmarks.<name>``; results go to ``benchmarks/results/``."""

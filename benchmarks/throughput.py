@@ -1,0 +1,108 @@
+"""Raw ``scene.ray_test`` throughput against the ``vpl`` integrator's matrix-element throughput.
+
+    python -m benchmarks.throughput [--quick]
+
+For each scene the same gather points and VPLs are used twice: once tracing only the shadow ray of
+every (gather point, VPL) pair (``ray_test``, the physical limit), once evaluating the full matrix
+element A(i, j) (gathers, both BSDFs, emission, clamped geometry, shadow ray) through the ``vpl``
+integrator's chunked kernel. The ratio is the share of raw ray throughput the integrator achieves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import drjit as dr  # noqa: E402
+import mitsuba as mi  # noqa: E402
+
+import lightslice_mi  # noqa: F401  (libLLVM, variant)
+from benchmarks.common import md_table, shared_scenes, write_results  # noqa: E402
+from lightslice_mi.gather import sample_gather_points  # noqa: E402
+from lightslice_mi.kernel import TransportMatrix  # noqa: E402
+from lightslice_mi.scene import load_scene  # noqa: E402
+from lightslice_mi.vpl import generate_vpls  # noqa: E402
+
+SCENES = ["staircase2/scene.xml", "sponza/sunsky.xml"]
+
+
+def raw_ray_test(A: TransportMatrix, rows: int) -> tuple[int, float]:
+    """Trace the shadow ray of every pair of the first ``rows`` rows; no shading. Returns (rays, s)."""
+    n, chunk = A.n, A.chunk
+    nr = max(1, chunk // n)
+    gp, vp = A.gp, A.vpls
+    total, t0 = 0, time.perf_counter()
+    for r0 in range(0, rows, nr):
+        cur = min(nr, rows - r0)
+        idx = dr.arange(mi.UInt32, cur * n)
+        li = idx // dr.opaque(mi.UInt32, n)
+        i = li + dr.opaque(mi.UInt32, r0)
+        j = idx - li * dr.opaque(mi.UInt32, n)
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        si.p = dr.gather(mi.Point3f, gp.si.p, i)
+        si.n = dr.gather(mi.Normal3f, gp.si.n, i)
+        p = dr.gather(mi.Point3f, vp.p, j)
+        d = dr.gather(mi.Vector3f, vp.n, j)
+        is_dir = dr.gather(mi.UInt32, vp.kind, j) == 2
+        ray = dr.select(is_dir, si.spawn_ray(d), si.spawn_ray_to(p))
+        hit = A.scene.ray_test(ray)
+        count = dr.block_reduce(dr.ReduceOp.Add, mi.UInt32(hit), n, mode="symbolic")
+        dr.eval(count)
+        total += cur * n
+    dr.sync_thread()
+    return total, time.perf_counter() - t0
+
+
+def kernel_elements(A: TransportMatrix, rows: int) -> tuple[int, float]:
+    """Full matrix elements of the first ``rows`` rows through the vpl integrator's kernel."""
+    n = A.n
+    before = A.stats.seconds
+
+    def pairs(i, k):
+        return k, mi.Float(1.0), k < n
+
+    A.accumulate(n, pairs, rows=rows, stage="bench")
+    return rows * n, A.stats.seconds - before
+
+
+def measure(rel: str, res: tuple[int, int], spp: int, num_vpls: int, repeats: int) -> dict:
+    scene = load_scene(shared_scenes() / rel, resolution=res, spp=spp,
+                       params={"integrator": "path", "max_depth": 8})
+    integ = mi.load_dict({"type": "vpl", "num_vpls": num_vpls, "max_depth": 8})
+    sensor = scene.sensors()[0]
+    sampler, _ = integ.prepare(sensor, 0, spp, [])
+    gp = sample_gather_points(integ, scene, sensor, sampler, 8)
+    vpls = generate_vpls(scene, num_vpls, 8, 0)
+    A = TransportMatrix(scene, gp, vpls, integ.clamp, 8)
+    rows = gp.m
+    raw_rate, kern_rate = [], []
+    raw_ray_test(A, min(rows, 64))  # compile
+    kernel_elements(A, min(rows, 64))
+    for _ in range(repeats):
+        n_raw, s_raw = raw_ray_test(A, rows)
+        n_k, s_k = kernel_elements(A, rows)
+        raw_rate.append(n_raw / s_raw)
+        kern_rate.append(n_k / s_k)
+    raw, kern = max(raw_rate), max(kern_rate)
+    return {"scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": vpls.count,
+            "pairs": rows * vpls.count, "raw_Mrays_s": raw / 1e6, "vpl_Melements_s": kern / 1e6,
+            "ratio": kern / raw}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (CI smoke run)")
+    args = ap.parse_args(argv)
+    res, spp, nv, reps = ((32, 18), 1, 2000, 1) if args.quick else ((128, 72), 2, 20000, 3)
+    rows = [measure(rel, res, spp, nv, reps) for rel in SCENES]
+    cols = [("scene", "scene"), ("resolution", "resolution"), ("spp", "spp"), ("vpls", "VPLs"),
+            ("pairs", "pairs"), ("raw_Mrays_s", "raw ray_test (M rays/s)"),
+            ("vpl_Melements_s", "vpl kernel (M elements/s)"), ("ratio", "ratio")]
+    table = md_table(rows, cols)
+    print(table)
+    name = "throughput_quick" if args.quick else "throughput"
+    write_results(name, {"rows": rows}, "# Shadow-ray throughput: raw vs vpl integrator\n\n" + table)
+
+
+if __name__ == "__main__":
+    main()
