@@ -143,10 +143,12 @@ class ManyLightsIntegrator(ADIntegrator):
                 estimate = self.solve(A, seed, stats)
                 value = gp.emission + estimate
                 stats.update(vpls=vpls.count, vpls_direct=vpls.n_direct, vpls_indirect=vpls.n_indirect,
-                             light_paths=vpls.light_paths, shadow_rays=A.stats.elements,
+                             light_paths=vpls.light_paths,
                              kernel_seconds=A.stats.seconds,
                              kernel_by_stage={k: {"elements": e, "seconds": s}
                                               for k, (e, s) in A.stats.by_stage.items()})
+                # Integrators that know which elements they skipped report their own ray count.
+                stats.setdefault("shadow_rays", A.stats.elements)
                 for key, secs in stats.pop("times", {}).items():
                     times[key] = secs
 

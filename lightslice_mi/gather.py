@@ -31,6 +31,8 @@ class GatherPoints:
         pos: film positions for splatting.
         wavelengths: sampled wavelengths (unused in RGB variants, kept for ``block.put``).
         spp: samples (gather points) per pixel.
+        grid: (width, height) of the pixel grid the gather points cover (gather point i belongs to
+            pixel i // spp, row-major), the film's crop plus its border if it samples the border.
     """
 
     si: mi.SurfaceInteraction3f
@@ -44,6 +46,7 @@ class GatherPoints:
     pos: mi.Vector2f
     wavelengths: object
     spp: int
+    grid: tuple[int, int] = (0, 0)
 
     @property
     def m(self) -> int:
@@ -89,6 +92,8 @@ def sample_gather_points(
     that escape, are invalid (zero rows of A) but still carry the emission they saw.
     """
     ray, weight, pos = integrator.sample_rays(scene, sensor, sampler)
+    film = sensor.film()
+    grid = film.crop_size() + (2 * film.rfilter().border_size() if film.sample_border() else 0)
     spp = sampler.sample_count()
     width = dr.width(pos)
 
@@ -140,4 +145,5 @@ def sample_gather_points(
         pos=pos,
         wavelengths=ray.wavelengths,
         spp=spp,
+        grid=(int(grid[0]), int(grid[1])),
     )

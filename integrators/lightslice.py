@@ -1,0 +1,165 @@
+"""``<integrator type="lightslice">``: LightSlice, matrix slice sampling (Ou & Pellacini 2011)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from lightslice_mi.clustering import PerSliceClusters, initial_clusters, refine_clusters
+from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.pictures import matrix_picture, slice_map_picture
+from lightslice_mi.slicing import (
+    INVALID_SLICE,
+    Slices,
+    build_slices,
+    embed_6d,
+    neighbors,
+    sample_representatives,
+)
+
+
+class LightSliceIntegrator(ManyLightsIntegrator):
+    r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
+
+    1. **Matrix slicing** (:func:`~lightslice_mi.slicing.build_slices`): gather points embedded in 6D
+       (position, normal x mean bounding-box extent / 8) and split by a kd-tree along the widest axis
+       until a slice S_i holds at most ``max_slice_size`` gather points.
+    2. **Slice sampling**: one random gather point per slice; its full row of A over all n VPLs (one
+       shadow ray each) is row i of the reduced matrix R (r x n). R includes the gather point's BSDF
+       (the authors' code leaves it out): with glossy materials the BSDF decides which VPLs matter, and
+       the global norms ||R_j|| that choose representatives then follow the actual contributions.
+    3. **Initial light clustering** (:func:`~lightslice_mi.clustering.initial_clusters`): columns of R
+       clustered with the cost of eqs. (1)-(2), d(p, q) = ||R_p|| ||R_q|| ||R̄_p - R̄_q||^2, by Hasan et
+       al.'s multi-set sampling into ``initial_fraction`` x ``columns`` clusters C_k^R.
+    4. **Per-slice refinement** (:func:`~lightslice_mi.clustering.refine_clusters`): per slice the local
+       matrix L_i (rows of S_i and its ``neighbors`` nearest slices); the highest-cost cluster is split
+       until the slice has ``columns`` clusters C_k^{L_i}; all slices in lock step.
+    5. **Per-slice reconstruction**: s = spp representatives per cluster, drawn proportional to
+       ||R_j|| with weight (sum_{p in C} ||R_p||) / ||R_j||; sample t of a pixel uses representative t,
+       and only the slice's own rows of each representative column are traced.
+
+    .. pluginparameters::
+
+     * - num_vpls, max_depth, clamp
+       - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
+     * - columns
+       - |int|
+       - Cluster budget per slice (representative columns per slice). (Default: 300)
+     * - max_slice_size
+       - |int|
+       - Largest number of gather points in one slice. (Default: 1024)
+     * - neighbors
+       - |int|
+       - Neighbouring slices whose rows join L_i. (Default: 8)
+     * - initial_fraction
+       - |float|
+       - Initial (global) clusters as a fraction of ``columns``. (Default: 0.3)
+    """
+
+    plugin_name = "lightslice"
+
+    def __init__(self, props: mi.Properties) -> None:
+        name = self.plugin_name
+        self.columns = read_prop(props, name, "columns", 300, int, 1, 1_000_000)
+        self.max_slice_size = read_prop(props, name, "max_slice_size", 1024, int, 1, 1 << 30)
+        self.neighbors = read_prop(props, name, "neighbors", 8, int, 0, 1024)
+        self.initial_fraction = read_prop(props, name, "initial_fraction", 0.3, float, 0.0, 1.0,
+                                          min_inclusive=False)
+        super().__init__(props)
+        self.last_slices: Slices | None = None
+        self.last_R: np.ndarray | None = None
+        self.last_assign: np.ndarray | None = None
+        self.last_clusters: PerSliceClusters | None = None
+
+    def describe(self) -> str:
+        return (f"columns = {self.columns}, max_slice_size = {self.max_slice_size}, "
+                f"neighbors = {self.neighbors}, initial_fraction = {self.initial_fraction}")
+
+    # ---------------------------------------------------------------------------------------------
+    def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
+        gp = A.gp
+        times: dict[str, float] = {}
+
+        # 1. Matrix slicing.
+        t0 = time.perf_counter()
+        extent = A.scene.bbox().extents()
+        scale = float(dr.mean(extent)) / 8.0 if A.scene.bbox().valid() else 1.0
+        x6 = embed_6d(gp.si.p, gp.si.sh_frame.n, gp.valid, scale)
+        slices = build_slices(x6, gp.valid, self.max_slice_size)
+        r = slices.count
+        times["slicing"] = time.perf_counter() - t0
+
+        # 2. Slice sampling: R = rows of A at one random gather point per slice.
+        t0 = time.perf_counter()
+        reps = sample_representatives(slices, seed)
+        R_np = A.rows(reps, stage="slice sampling")
+        R = mi.TensorXf(R_np)
+        times["slice_sampling"] = time.perf_counter() - t0
+
+        # 3. Initial (global) light clustering of the columns of R.
+        t0 = time.perf_counter()
+        n_init = max(1, int(round(self.initial_fraction * self.columns)))
+        assign, n_global = initial_clusters(R, n_init, seed)
+        times["initial_clustering"] = time.perf_counter() - t0
+
+        # 4. Per-slice refinement on L_i, all slices in lock step (+ representatives, step 5a).
+        t0 = time.perf_counter()
+        k = min(self.neighbors, max(r - 1, 0))
+        nb = neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
+        clusters = refine_clusters(R, nb, assign, self.columns, seed, num_reps=gp.spp)
+        times["refinement"] = time.perf_counter() - t0
+
+        # 5. Per-slice reconstruction: gather point i (sample t = i mod s) of slice S uses the t-th
+        # representative of each of S's clusters; only S's rows of those columns are traced.
+        t0 = time.perf_counter()
+        c_max, s = clusters.c_max, clusters.num_reps
+        slice_id = slices.slice_id
+        rep_col, rep_w = clusters.rep_col, clusters.rep_weight
+
+        def pairs(i: mi.UInt32, kk: mi.UInt32):
+            sl = dr.gather(mi.UInt32, slice_id, i)
+            ok = sl != INVALID_SLICE
+            t = i % dr.opaque(mi.UInt32, s)
+            slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, s) + t
+            w = dr.gather(mi.Float, rep_w, slot, ok)
+            return dr.gather(mi.UInt32, rep_col, slot, ok), w, ok & (w > 0)
+
+        estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
+            else dr.zeros(mi.Spectrum, gp.m)
+        times["reconstruction"] = time.perf_counter() - t0
+
+        # Shadow rays actually traced: R's rows plus each slice's rows x its clusters.
+        recon_rays = int(np.sum(slices.sizes.astype(np.int64) * clusters.num_clusters.astype(np.int64)))
+        stats.update(
+            slices=r, rows=r, columns=self.columns, global_clusters=int(n_global),
+            avg_clusters_per_slice=float(np.mean(clusters.num_clusters)) if r else 0.0,
+            max_slice_size=self.max_slice_size, neighbors=k, initial_fraction=self.initial_fraction,
+            shadow_rays=int(r) * A.n + recon_rays, slice_sampling_rays=int(r) * A.n,
+            reconstruction_rays=recon_rays, clustering=clusters.stats, times=times,
+        )
+        self.last_slices = slices
+        self.last_R = R_np
+        self.last_assign = np.asarray(assign)
+        self.last_clusters = clusters
+        return estimate
+
+    # -- pictures ---------------------------------------------------------------------------------
+    def slice_map(self) -> np.ndarray:
+        """The last render's slices, one colour each (paper Fig. 3, last column), as uint8 H x W x 3."""
+        if self.last_slices is None or self.last_gather is None:
+            raise RuntimeError("slice_map(): render a scene first")
+        return slice_map_picture(self.last_slices.slice_id, self.last_gather)
+
+    def matrix_picture(self) -> np.ndarray:
+        """The last render's reduced matrix R (rows = slices, columns = VPLs by cluster), uint8."""
+        if self.last_R is None:
+            raise RuntimeError("matrix_picture(): render a scene first")
+        return matrix_picture(self.last_R, self.last_assign)
+
+
+mi.register_integrator("lightslice", lambda props: LightSliceIntegrator(props))

@@ -1,0 +1,120 @@
+"""``<integrator type="mrcs">``: Matrix Row-Column Sampling (Hasan, Pellacini & Bala 2007)."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from lightslice_mi.clustering import initial_clusters, select_representatives_global, split_clusters_global
+from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.pictures import matrix_picture
+
+
+def stratified_rows(gp_grid: tuple[int, int], spp: int, rows: int, seed: int) -> np.ndarray:
+    """``rows`` gather-point indices, one uniformly random sample per cell of a jittered image grid."""
+    w, h = gp_grid
+    gx = max(1, min(w, int(round(math.sqrt(rows * w / max(h, 1))))))
+    gy = max(1, min(h, int(math.ceil(rows / gx))))
+    rng = np.random.default_rng(seed + 101)
+    cells = np.arange(gx * gy)
+    if cells.size > rows:  # drop a random subset of cells so that exactly `rows` remain
+        cells = np.sort(rng.choice(cells, size=rows, replace=False))
+    cx, cy = cells % gx, cells // gx
+    x0, x1 = (cx * w) // gx, ((cx + 1) * w) // gx
+    y0, y1 = (cy * h) // gy, ((cy + 1) * h) // gy
+    px = x0 + (rng.random(cells.size) * np.maximum(x1 - x0, 1)).astype(np.int64)
+    py = y0 + (rng.random(cells.size) * np.maximum(y1 - y0, 1)).astype(np.int64)
+    t = rng.integers(0, spp, cells.size)
+    return ((py * w + px) * spp + t).astype(np.uint32)
+
+
+class MRCSIntegrator(ManyLightsIntegrator):
+    r"""Matrix Row-Column Sampling: one global light clustering, full columns rendered.
+
+    1. ``rows`` rows of A sampled stratified over the image (a jittered grid of pixels), each a full row
+       over all n VPLs (shadow rays): the reduced matrix R.
+    2. The columns of R clustered into ``columns`` clusters as Hasan et al. do: about 2/3 of the budget
+       by sampling clustering with the cost of eq. (2) (the same kernel as LightSlice's initial
+       clustering), the rest by top-down splitting of the highest-cost cluster (LightSlice's split
+       kernel applied to the whole of R).
+    3. s = spp representatives per cluster, drawn proportional to ||R_j|| with weight
+       (sum_{p in C} ||R_p||) / ||R_j||; sample t of every pixel uses representative t, and every
+       representative is rendered as a full column (all pixels).
+
+    .. pluginparameters::
+
+     * - num_vpls, max_depth, clamp
+       - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
+     * - rows
+       - |int|
+       - Sampled rows (the authors' default is 300). (Default: 300)
+     * - columns
+       - |int|
+       - Number of clusters, i.e. representative columns (authors: 900). (Default: 900)
+    """
+
+    plugin_name = "mrcs"
+
+    def __init__(self, props: mi.Properties) -> None:
+        name = self.plugin_name
+        self.rows = read_prop(props, name, "rows", 300, int, 1, 1_000_000)
+        self.columns = read_prop(props, name, "columns", 900, int, 1, 10_000_000)
+        super().__init__(props)
+        self.last_R: np.ndarray | None = None
+        self.last_assign: np.ndarray | None = None
+
+    def describe(self) -> str:
+        return f"rows = {self.rows}, columns = {self.columns}"
+
+    def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
+        gp = A.gp
+        times: dict[str, float] = {}
+
+        t0 = time.perf_counter()
+        rows = stratified_rows(gp.grid, gp.spp, min(self.rows, gp.m), seed)
+        R_np = A.rows(mi.UInt32(rows), stage="row sampling")
+        R = mi.TensorXf(R_np)
+        times["row_sampling"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        n_sampled = max(1, min(self.columns, int(round(self.columns * 2 / 3))))
+        assign, count = initial_clusters(R, n_sampled, seed)
+        if count < self.columns:
+            assign, count = split_clusters_global(R, assign, self.columns, seed)
+        clusters = select_representatives_global(R, assign, gp.spp, seed)
+        times["clustering"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        c_max, s = clusters.c_max, clusters.num_reps
+        rep_col, rep_w = clusters.rep_col, clusters.rep_weight
+
+        def pairs(i: mi.UInt32, k: mi.UInt32):
+            slot = k * dr.opaque(mi.UInt32, s) + i % dr.opaque(mi.UInt32, s)
+            w = dr.gather(mi.Float, rep_w, slot)
+            return dr.gather(mi.UInt32, rep_col, slot), w, w > 0
+
+        estimate = A.accumulate(c_max, pairs, stage="columns") if c_max > 0 else dr.zeros(mi.Spectrum, gp.m)
+        times["columns"] = time.perf_counter() - t0
+
+        used = int(clusters.num_clusters[0]) if len(clusters.num_clusters) else 0
+        stats.update(rows=len(rows), columns=self.columns, clusters=int(count), represented_clusters=used,
+                     shadow_rays=len(rows) * A.n + gp.m * used, row_sampling_rays=len(rows) * A.n,
+                     column_rays=gp.m * used, clustering=clusters.stats, times=times)
+        self.last_R = R_np
+        self.last_assign = np.asarray(assign)
+        return estimate
+
+    def matrix_picture(self) -> np.ndarray:
+        """The last render's reduced matrix R (rows = sampled pixels, columns = VPLs by cluster)."""
+        if self.last_R is None:
+            raise RuntimeError("matrix_picture(): render a scene first")
+        return matrix_picture(self.last_R, self.last_assign)
+
+
+mi.register_integrator("mrcs", lambda props: MRCSIntegrator(props))
