@@ -1,0 +1,320 @@
+"""Light clustering (lightslice_mi/clustering.py): initial clustering, per-slice refinement and
+representatives, checked against numpy references and the estimator's invariants on synthetic
+transport matrices with local structure."""
+
+from __future__ import annotations
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import lightslice_mi  # noqa: F401  (selects libLLVM before drjit is used)
+from lightslice_mi import clustering as CL
+from lightslice_mi import slicing as SL
+from lightslice_mi.errors import LightsliceError
+
+mi.set_variant("llvm_ad_rgb")
+
+# ------------------------------------------------------------------------------------------------
+# synthetic scenes and a reconstruction helper
+
+
+def synth_matrix(m=1500, n=1200, seed=0, rooms=4, cross=0.0, bright=0.02):
+    """A = m x n x 3 transport matrix of floor gather points lit by VPLs above them: 1/d^2 makes the
+    lighting local, "rooms" (no visibility across walls) make it block-sparse, a few VPLs are bright."""
+    rng = np.random.default_rng(seed)
+    gp = rng.random((m, 2))
+    vp = np.concatenate([rng.random((n, 2)), rng.uniform(0.03, 0.4, (n, 1))], 1)
+    room_g = (gp[:, 0] * rooms).astype(int) * rooms + (gp[:, 1] * rooms).astype(int)
+    room_v = (vp[:, 0] * rooms).astype(int) * rooms + (vp[:, 1] * rooms).astype(int)
+    inten = np.where(rng.random(n) < bright, 30.0, np.exp(rng.normal(-3, 1.0, n)))
+    col = rng.uniform(0.2, 1.0, (n, 3))
+    d = np.concatenate([gp, np.zeros((m, 1))], 1)[:, None, :] - vp[None]
+    d2 = (d**2).sum(-1)
+    cos = vp[None, :, 2] / np.sqrt(d2)
+    vis = (room_g[:, None] == room_v[None, :]) | (rng.random((m, n)) < cross)
+    A = (inten[None, :, None] * col[None] * (cos * cos / np.maximum(d2, 1e-4) * vis)[:, :, None])
+    x6 = np.concatenate([gp, np.zeros((m, 1)), np.tile([0.0, 0.0, 0.125], (m, 1))], 1)
+    return A.astype(np.float32), x6.astype(np.float32)
+
+
+class Scene:
+    def __init__(self, m=1500, n=1200, seed=0, max_slice=40, **kw):
+        self.A, x6 = synth_matrix(m, n, seed, **kw)
+        self.m, self.n = m, n
+        self.sl = SL.build_slices(x6, True, max_slice)
+        self.r = self.sl.count
+        self.sid = self.sl.slice_id.numpy()
+        self.reps = SL.sample_representatives(self.sl, 1).numpy()
+        self.Rn = self.A[self.reps]
+        self.R = mi.TensorXf(self.Rn)
+        self.nb = SL.neighbors(self.sl.centers, 8)
+        self.gnorm = np.sqrt((self.Rn.astype(np.float64) ** 2).sum((0, 2)))
+        self.exact = self.A.astype(np.float64).sum(1)
+
+    def reconstruct(self, res, per_slice=True):
+        """Per-Slice Reconstruction: est(x) = 1/s sum_t sum_k w_kt A(x, j_kt) for x in slice i."""
+        s, c = res.num_reps, res.c_max
+        col = res.rep_col.numpy().reshape(-1, c * s)
+        w = res.rep_weight.numpy().reshape(-1, c * s).astype(np.float64)
+        est = np.zeros((self.m, 3))
+        for i in range(self.r):
+            mem = np.nonzero(self.sid == i)[0]
+            k = i if per_slice else 0
+            est[mem] = (self.A[mem][:, col[k]] * w[k][None, :, None]).sum(1) / s
+        return est
+
+    def relerr(self, est):
+        return float(np.sqrt(((est - self.exact) ** 2).sum() / (self.exact**2).sum()))
+
+    def local(self, i):
+        """L_i as (n, 3(k+1)) column vectors."""
+        rows = np.concatenate([[i], self.nb[i]])
+        return self.Rn[rows].astype(np.float64).transpose(1, 0, 2).reshape(self.n, -1)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return Scene()
+
+
+def cluster_cost(L, labels):
+    """sum_k cost(C_k) = sum_k (sum ||L_p||)^2 - ||sum L_p||^2 (half of eq. (1) with eq. (2))."""
+    w = np.linalg.norm(L, axis=1)
+    K = labels.max() + 1
+    W = np.bincount(labels, weights=w, minlength=K)
+    S = np.zeros((K, L.shape[1]))
+    np.add.at(S, labels, L)
+    return float((W**2 - (S**2).sum(1)).sum())
+
+
+# ------------------------------------------------------------------------------------------------
+# initial clustering
+
+
+def test_column_norms(scene):
+    np.testing.assert_allclose(CL.column_norms(scene.R).numpy(), scene.gnorm, rtol=1e-5)
+
+
+def test_initial_clusters_exact_distances(scene):
+    # proj_dim >= 3r: no projection, so the assignment must be the exact eq. (2) argmin
+    assign, count, st = CL.initial_clusters(scene.R, 30, seed=2, proj_dim=3 * scene.r, return_stats=True)
+    a = assign.numpy()
+    cen = st["centres"]
+    X = scene.Rn.astype(np.float64).transpose(1, 0, 2).reshape(scene.n, -1)
+    w = np.linalg.norm(X, axis=1)
+    Xb = X / np.where(w > 0, w, 1)[:, None]
+    d = w[:, None] * w[None, cen] * ((Xb[:, None, :] - Xb[None, cen, :]) ** 2).sum(-1)
+    best = d.min(1)
+    # the chosen centre attains the minimum (up to float32 rounding), ties allowed
+    nz = w > 0
+    chosen_cluster_centre = {}
+    for k, c in enumerate(cen):
+        chosen_cluster_centre.setdefault(a[c], k)
+    got = np.array([d[p, chosen_cluster_centre[a[p]]] for p in np.nonzero(nz)[0]])
+    assert np.all(got <= best[nz] * (1 + 1e-3) + 1e-9 * best[nz].max())
+    assert count <= 31 and a.max() == count - 1
+    assert len(np.unique(a)) == count
+
+
+def test_initial_clusters_projected_is_close_to_exact(scene):
+    X = scene.Rn.astype(np.float64).transpose(1, 0, 2).reshape(scene.n, -1)
+    exact, _ = CL.initial_clusters(scene.R, 40, seed=3, proj_dim=3 * scene.r)
+    proj, _ = CL.initial_clusters(scene.R, 40, seed=3, proj_dim=50)
+    c_exact = cluster_cost(X, exact.numpy())
+    c_proj = cluster_cost(X, proj.numpy())
+    assert c_proj <= 1.25 * c_exact
+    # both are much better than one cluster
+    assert c_exact < 0.5 * cluster_cost(X, np.zeros(scene.n, np.int64))
+
+
+def test_initial_clusters_zero_columns_and_determinism():
+    rng = np.random.default_rng(0)
+    Rn = rng.random((5, 300, 3)).astype(np.float32) ** 4
+    Rn[:, ::7] = 0  # zero-norm columns
+    R = mi.TensorXf(Rn)
+    a1, c1 = CL.initial_clusters(R, 20, seed=5)
+    a2, c2 = CL.initial_clusters(R, 20, seed=5)
+    a3, _ = CL.initial_clusters(R, 20, seed=6)
+    a1 = a1.numpy()
+    np.testing.assert_array_equal(a1, a2.numpy())
+    assert c1 == c2 and (a1 != a3.numpy()).any()
+    zero = np.zeros(300, bool)
+    zero[::7] = True
+    assert len(np.unique(a1[zero])) == 1 and not np.isin(a1[~zero], a1[zero]).any()
+    assert sorted(np.unique(a1)) == list(range(c1))
+    # all-zero matrix: a single cluster
+    a0, c0 = CL.initial_clusters(mi.TensorXf(np.zeros((3, 10, 3), np.float32)), 5, seed=1)
+    assert c0 == 1 and (a0.numpy() == 0).all()
+
+
+def test_initial_clusters_errors():
+    with pytest.raises(LightsliceError):
+        CL.initial_clusters(mi.TensorXf(np.zeros((3, 10), np.float32)), 5, seed=1)
+    with pytest.raises(LightsliceError):
+        CL.initial_clusters(mi.TensorXf(np.ones((3, 10, 3), np.float32)), 0, seed=1)
+
+
+# ------------------------------------------------------------------------------------------------
+# refinement and representatives
+
+
+def check_weights(scene, res, assignment, global_assign=None):
+    """rep weight * ||R_j|| == sum of ||R_p|| over the rep's cluster; reps belong to their cluster."""
+    s, c = res.num_reps, res.c_max
+    col = res.rep_col.numpy().reshape(-1, c, s)
+    w = res.rep_weight.numpy().reshape(-1, c, s)
+    for i in range(col.shape[0]):
+        nc = res.num_clusters[i]
+        assert (w[i, nc:] == 0).all()
+        lab = assignment[i]
+        Wc = np.bincount(lab, weights=scene.gnorm)
+        for k in range(nc):
+            cl = lab[col[i, k]]
+            assert len(np.unique(cl)) == 1  # the s reps of a slot share the cluster
+            np.testing.assert_allclose(w[i, k] * scene.gnorm[col[i, k]], Wc[cl[0]], rtol=1e-4)
+        # every cluster with a nonzero weight got exactly one slot
+        assert len(np.unique(lab[col[i, :nc, 0]])) == nc == (Wc > 0).sum()
+
+
+def test_refine_invariants(scene):
+    assign, c0 = CL.initial_clusters(scene.R, 30, seed=1)
+    res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=3, return_assignment=True)
+    assert res.rep_col.numpy().shape == (scene.r * res.c_max * 3,)
+    assert (res.num_clusters == 80).all() and res.c_max == 80
+    asg = res.assignment
+    g = assign.numpy()
+    for i in range(0, scene.r, 5):
+        # local clusters only split global ones, and the total local cost went down
+        for k in np.unique(asg[i]):
+            assert len(np.unique(g[asg[i] == k])) == 1
+        L = scene.local(i)
+        assert cluster_cost(L, asg[i]) < 0.8 * cluster_cost(L, g)
+    check_weights(scene, res, asg)
+
+
+def test_refine_deterministic_and_batch_independent(scene):
+    assign, _ = CL.initial_clusters(scene.R, 25, seed=1)
+    a = CL.refine_clusters(scene.R, scene.nb, assign, 60, seed=9, num_reps=2)
+    b = CL.refine_clusters(scene.R, scene.nb, assign, 60, seed=9, num_reps=2, batch_slices=7)
+    c = CL.refine_clusters(scene.R, scene.nb, assign, 60, seed=10, num_reps=2)
+    np.testing.assert_array_equal(a.rep_col.numpy(), b.rep_col.numpy())
+    np.testing.assert_array_equal(a.rep_weight.numpy(), b.rep_weight.numpy())
+    assert b.stats["batches"] > 1
+    assert (a.rep_col.numpy() != c.rep_col.numpy()).any()
+
+
+def test_refine_to_singletons_is_exact():
+    # generic dense matrix: with a budget >= n every column ends in its own cluster, weight 1
+    rng = np.random.default_rng(2)
+    r, n = 6, 50
+    Rn = (rng.random((r, n, 3)) + 0.01).astype(np.float32)
+    R = mi.TensorXf(Rn)
+    nb = SL.neighbors(rng.random((r, 6)), 2)
+    assign, _ = CL.initial_clusters(R, 5, seed=0)
+    res = CL.refine_clusters(R, nb, assign, n + 10, seed=1, num_reps=2)
+    assert (res.num_clusters == n).all() and res.c_max == n
+    col = res.rep_col.numpy().reshape(r, n, 2)
+    w = res.rep_weight.numpy().reshape(r, n, 2)
+    for i in range(r):
+        assert sorted(col[i, :, 0]) == list(range(n))
+        np.testing.assert_array_equal(col[i, :, 0], col[i, :, 1])
+    np.testing.assert_allclose(w, 1.0, rtol=1e-6)
+    # hence the reconstruction of any row is its exact row sum
+    A = rng.random((20, n, 3))
+    est = (A[:, col[0, :, 0]] * w[0, :, 0][None, :, None]).sum(1)
+    np.testing.assert_allclose(est, A.sum(1), rtol=1e-5)
+
+
+def test_budget_below_initial_keeps_global_clusters(scene):
+    assign, c0 = CL.initial_clusters(scene.R, 30, seed=1)
+    res = CL.refine_clusters(scene.R, scene.nb, assign, 5, seed=1, return_assignment=True)
+    assert res.stats["steps"] == 0
+    g = assign.numpy()
+    for i in range(scene.r):
+        np.testing.assert_array_equal(res.assignment[i], g)
+
+
+def test_unbiased_reconstruction():
+    sc = Scene(m=600, n=500, seed=3, max_slice=40, rooms=3, cross=0.02)
+    assign, _ = CL.initial_clusters(sc.R, 12, seed=1)
+    K = 40
+    tot = []
+    per_slice = []
+    for s in range(K):
+        est = sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s))
+        tot.append(est.sum())
+        per_slice.append(np.bincount(sc.sid, weights=est.sum(1), minlength=sc.r))
+    tot = np.array(tot)
+    exact_tot = sc.exact[:, :].sum()
+    assert abs(tot.mean() - exact_tot) < 4 * tot.std(ddof=1) / np.sqrt(K) + 1e-6 * exact_tot
+    ps = np.array(per_slice)
+    ex_ps = np.bincount(sc.sid, weights=sc.exact.sum(1), minlength=sc.r)
+    z = (ps.mean(0) - ex_ps) / (ps.std(0, ddof=1) / np.sqrt(K) + 1e-12 * ex_ps.max())
+    assert np.mean(np.abs(z) < 3.5) > 0.9  # per-slice means agree with the exact sums
+
+
+def test_refinement_beats_global_clusters_at_equal_count(scene):
+    assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
+    # MRCS-style global clusters with the same count: sampling then global top-down splitting
+    g0, _ = CL.initial_clusters(scene.R, 70, seed=1)
+    g_assign, g_count = CL.split_clusters_global(scene.R, g0, 100, seed=1)
+    ref, glob = [], []
+    for s in range(6):
+        res = CL.refine_clusters(scene.R, scene.nb, assign, 100, seed=s)
+        ref.append(scene.relerr(scene.reconstruct(res)))
+        gres = CL.select_representatives_global(scene.R, g_assign, 1, seed=s)
+        assert gres.num_clusters[0] == 100
+        glob.append(scene.relerr(scene.reconstruct(gres, per_slice=False)))
+    assert np.mean(ref) < 0.85 * np.mean(glob)
+
+
+def test_split_clusters_global(scene):
+    X = scene.Rn.astype(np.float64).transpose(1, 0, 2).reshape(scene.n, -1)
+    a0, c0 = CL.initial_clusters(scene.R, 20, seed=2)
+    a1, c1 = CL.split_clusters_global(scene.R, a0, 60, seed=3)
+    a0n, a1n = a0.numpy(), a1.numpy()
+    assert c1 == 60 + (c0 - len(np.unique(a0n[scene.gnorm > 0])))  # + the zero-norm cluster if any
+    assert sorted(np.unique(a1n)) == list(range(c1))
+    assert (a1n[a0n < c0] < c1).all()
+    for k in range(c1):
+        assert len(np.unique(a0n[a1n == k])) == 1  # only splits
+    assert cluster_cost(X, a1n) < 0.7 * cluster_cost(X, a0n)
+
+
+def test_select_representatives_global_weights(scene):
+    a0, c0 = CL.initial_clusters(scene.R, 25, seed=2)
+    res = CL.select_representatives_global(scene.R, a0, 4, seed=1)
+    assert res.rep_col.numpy().shape == (res.c_max * 4,)
+    check_weights(scene, res, a0.numpy()[None, :])
+
+
+def test_min_local_share_and_cut_sample_keep_invariants(scene):
+    assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
+    exact = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4)
+    res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=1e-2, cut_sample=16,
+                             return_assignment=True)
+    assert res.stats["splittable_entries"] < exact.stats["splittable_entries"]
+    # few columns stay splittable per slice here, so some slices run out of cost before the budget
+    assert (res.num_clusters <= 80).all() and np.mean(res.num_clusters == 80) > 0.8
+    check_weights(scene, res, res.assignment)
+    e_exact = np.mean([scene.relerr(scene.reconstruct(
+        CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=s))) for s in range(4)])
+    e_fast = np.mean([scene.relerr(scene.reconstruct(
+        CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=s, min_local_share=1e-2, cut_sample=16)))
+        for s in range(4)])
+    assert e_fast < 1.5 * e_exact
+
+
+def test_refine_errors(scene):
+    assign, _ = CL.initial_clusters(scene.R, 10, seed=1)
+    with pytest.raises(LightsliceError):
+        CL.refine_clusters(scene.R, scene.nb[:-1], assign, 20, seed=1)
+    with pytest.raises(LightsliceError):
+        CL.refine_clusters(scene.R, scene.nb, assign, 0, seed=1)
+    with pytest.raises(LightsliceError):
+        CL.refine_clusters(scene.R, scene.nb, mi.UInt32(np.zeros(5, np.uint32)), 20, seed=1)
+    with pytest.raises(LightsliceError):
+        CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, num_reps=0)
+    with pytest.raises(LightsliceError):
+        CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, min_local_share=1.5)
