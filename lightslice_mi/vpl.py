@@ -113,42 +113,102 @@ def _rng(seed: int, size: int, stream: int) -> mi.PCG32:
     return mi.PCG32(size, initstate=mi.UInt64(state), initseq=seq)
 
 
-def _emitter_kinds(scene: mi.Scene) -> mi.UInt32:
-    """Host-side table emitter index -> VPL kind, so per-lane dispatch is a gather, not a vcall."""
-    kinds = []
-    for emitter in scene.emitters():
-        flags = emitter.flags()
-        if flags & (mi.EmitterFlags.Infinite | mi.EmitterFlags.DeltaDirection):
-            kinds.append(VPLKind.DIRECTIONAL)
-        elif flags & mi.EmitterFlags.DeltaPosition:
-            kinds.append(VPLKind.POINT)
-        elif flags & mi.EmitterFlags.Surface:
-            kinds.append(VPLKind.SURFACE)
-        else:
-            from .errors import LightsliceError
+def _emitter_kind(emitter: mi.Emitter) -> int:
+    flags = emitter.flags()
+    if flags & (mi.EmitterFlags.Infinite | mi.EmitterFlags.DeltaDirection):
+        return VPLKind.DIRECTIONAL
+    if flags & mi.EmitterFlags.DeltaPosition:
+        return VPLKind.POINT
+    if flags & mi.EmitterFlags.Surface:
+        return VPLKind.SURFACE
+    from .errors import LightsliceError
 
-            raise LightsliceError(f"unsupported emitter type: {emitter} (flags {int(flags)})")
-    return mi.UInt32(np.array(kinds, dtype=np.uint32))
+    raise LightsliceError(f"unsupported emitter type: {emitter} (flags {int(flags)})")
 
 
-def sample_direct_vpls(scene: mi.Scene, count: int, seed: int) -> dict:
-    """Direct VPLs on the emitters (stratified), as a dict of VPL fields."""
-    idx = dr.arange(mi.UInt32, count)
+@dataclass
+class EmitterTable:
+    """The scene's emitters in a load-independent order, with their estimated power.
+
+    Mitsuba may list a scene's emitters in a different order on every load (shapes load in parallel),
+    so VPLs indexed by ``scene.emitters()`` order would differ between two loads of the same file with
+    the same seed. Sorting by a geometric key makes the VPLs a function of the scene and the seed only.
+    Power (luminance flux) is estimated from ``sample_ray`` weights; VPL budgets and particle emission
+    are proportional to it rather than uniform over emitters, so a scene with one bright and twelve
+    dim lights spends its VPLs where the light is.
+    """
+
+    emitters: mi.EmitterPtr  # sorted
+    kinds: np.ndarray
+    power: np.ndarray  # luminance flux per emitter (> 0 where it emits)
+
+    @property
+    def count(self) -> int:
+        return len(self.kinds)
+
+
+def _emitter_key(emitter: mi.Emitter) -> tuple:
+    shape = emitter.get_shape()
+    box = shape.bbox() if shape is not None else None
+    geo = tuple(float(v) for v in (*box.min, *box.max)) if box is not None else ()
+    return (geo, str(emitter))
+
+
+def emitter_table(scene: mi.Scene, probes: int = 1024) -> EmitterTable:
+    """Sorted emitters and their power (luminance flux), estimated from ``probes`` rays each."""
+    ems = sorted(scene.emitters(), key=_emitter_key)
+    kinds = np.array([_emitter_kind(e) for e in ems], dtype=np.uint32)
+    table = mi.EmitterPtr(ems)
+    k_all = dr.arange(mi.UInt32, len(ems) * probes)
+    ptr = dr.gather(mi.EmitterPtr, table, k_all // probes)
+    k = k_all % probes
+    u1 = mi.Point2f(mi.radical_inverse_2(k, mi.UInt32(0)), mi.sobol_2(k, mi.UInt32(0)))
+    u2 = mi.Point2f(mi.radical_inverse_2(k, mi.UInt32(0x5BD1E995)), mi.sobol_2(k, mi.UInt32(0x1B873593)))
+    _, weight = ptr.sample_ray(0.0, 0.5, u1, u2, mi.Bool(True))
+    lum = mi.luminance(weight) if dr.size_v(mi.Spectrum) == 3 else weight[0]
+    lum = dr.select(dr.isfinite(lum), dr.maximum(lum, 0.0), 0.0)
+    power = np.array(dr.block_reduce(dr.ReduceOp.Add, lum, probes), dtype=np.float64) / probes
+    return EmitterTable(emitters=table, kinds=kinds, power=power)
+
+
+def allocate(count: int, power: np.ndarray) -> np.ndarray:
+    """VPLs per emitter proportional to power (largest remainder), at least one per emitting emitter."""
+    emitting = power > 0
+    alloc = np.zeros(len(power), dtype=np.int64)
+    if not emitting.any() or count <= 0:
+        return alloc
+    share = np.where(emitting, power / power[emitting].sum(), 0.0) * count
+    alloc = np.floor(share).astype(np.int64)
+    if count >= emitting.sum():
+        alloc[emitting & (alloc == 0)] = 1  # no emitter may be left without VPLs (that would be bias)
+    rest = count - alloc.sum()
+    if rest > 0:
+        alloc[np.argsort(-(share - np.floor(share)), kind="stable")[:rest]] += 1
+    while alloc.sum() > count:  # the minimum of one per emitter overshot: trim the largest
+        alloc[np.argmax(alloc)] -= 1
+    return alloc
+
+
+def sample_direct_vpls(scene: mi.Scene, table: EmitterTable, count: int, seed: int) -> dict:
+    """Direct VPLs on the emitters, as a dict of VPL fields.
+
+    Emitter e gets c_e VPLs proportional to its power (:func:`allocate`), placed by a scrambled
+    (0,2)-sequence with a Cranley-Patterson rotation, i.e. stratified over the emitter's domain, and
+    each weighted 1 / c_e (the allocation is deterministic: no selection probability).
+    """
+    alloc = allocate(count, table.power)
+    count = int(alloc.sum())
+    first = np.concatenate([[0], np.cumsum(alloc)[:-1]])
+    emitter_idx = mi.UInt32(np.repeat(np.arange(table.count, dtype=np.uint32), alloc))
+    local = mi.UInt32((np.arange(count) - np.repeat(first, alloc)).astype(np.uint32))
+    per_emitter = mi.Float(np.repeat(alloc, alloc).astype(np.float32))
     rng = _rng(seed, 1, 1)
-    jitter = rng.next_float32()
     rot = mi.Point2f(rng.next_float32(), rng.next_float32())
-    dr.eval(jitter, rot)
-    # Stratified emitter choice: consecutive strata fall on the same emitter, proportionally to weight.
-    u_sel = dr.minimum((mi.Float(idx) + jitter) / count, dr.one_minus_epsilon(mi.Float))
-    emitter_idx, sel_weight, _ = scene.sample_emitter(u_sel)
-    # With a single emitter Mitsuba returns width-1 literals: broadcast to one entry per VPL.
-    emitter_idx = dr.zeros(mi.UInt32, count) + emitter_idx
-    sel_weight = dr.zeros(mi.Float, count) + sel_weight
-    # (0,2)-sequence points: well spread over each emitter's contiguous run of strata.
-    u2 = mi.Point2f(mi.radical_inverse_2(idx, mi.UInt32(0)), mi.sobol_2(idx, mi.UInt32(0))) + rot
+    dr.eval(rot)
+    u2 = mi.Point2f(mi.radical_inverse_2(local, mi.UInt32(0)), mi.sobol_2(local, mi.UInt32(0))) + rot
     u2 = u2 - dr.floor(u2)
-    emitter = dr.gather(mi.EmitterPtr, scene.emitters_dr(), emitter_idx)
-    kind = dr.gather(mi.UInt32, _emitter_kinds(scene), emitter_idx)
+    emitter = dr.gather(mi.EmitterPtr, table.emitters, emitter_idx)
+    kind = dr.gather(mi.UInt32, mi.UInt32(table.kinds), emitter_idx)
 
     is_surf = kind == VPLKind.SURFACE
     is_dir = kind == VPLKind.DIRECTIONAL
@@ -163,7 +223,7 @@ def sample_direct_vpls(scene: mi.Scene, count: int, seed: int) -> dict:
     it.p = mi.Point3f(scene.bbox().center())
     ds, dir_weight = emitter.sample_direction(it, u2, is_dir | is_point)
 
-    scale = sel_weight / count
+    scale = dr.rcp(per_emitter)
     intensity = dr.select(is_surf, le * pos_weight, dr.select(is_dir, dir_weight, 1.0)) * scale
     intensity = dr.select(dr.isfinite(intensity), intensity, 0.0)
     p = dr.select(is_surf, ps.p, ds.p)
@@ -182,14 +242,19 @@ def sample_direct_vpls(scene: mi.Scene, count: int, seed: int) -> dict:
     }
 
 
-def _trace_particles(scene: mi.Scene, paths: int, max_depth: int, seed: int, stream: int,
-                     rr_depth: int = 3) -> list[dict]:
-    """Trace ``paths`` light paths; return per-bounce lists of deposited (compacted) vertices."""
+def _trace_particles(scene: mi.Scene, table: EmitterTable, paths: int, max_depth: int, seed: int,
+                     stream: int, rr_depth: int = 3) -> list[dict]:
+    """Trace ``paths`` light paths; return per-bounce lists of deposited (compacted) vertices.
+
+    The emitter of a path is chosen proportionally to its power (see :class:`EmitterTable`).
+    """
     rng = _rng(seed, paths, stream)
-    ray, beta, _ = scene.sample_emitter_ray(
-        0.0, rng.next_float32(), mi.Point2f(rng.next_float32(), rng.next_float32()),
-        mi.Point2f(rng.next_float32(), rng.next_float32()), mi.Bool(True))
-    beta = mi.Spectrum(beta)
+    dist = mi.DiscreteDistribution(mi.Float(table.power.astype(np.float32)))
+    e_idx, u_rest, pmf = dist.sample_reuse_pmf(rng.next_float32())
+    emitter = dr.gather(mi.EmitterPtr, table.emitters, e_idx)
+    ray, beta = emitter.sample_ray(0.0, u_rest, mi.Point2f(rng.next_float32(), rng.next_float32()),
+                                   mi.Point2f(rng.next_float32(), rng.next_float32()), mi.Bool(True))
+    beta = mi.Spectrum(beta) / dr.maximum(pmf, 1e-30)
     beta0 = dr.maximum(dr.max(beta), 1e-30)
     active = dr.isfinite(dr.max(beta)) & (dr.max(beta) > 0)
     ctx = mi.BSDFContext(mi.TransportMode.Importance)
@@ -226,14 +291,15 @@ def _trace_particles(scene: mi.Scene, paths: int, max_depth: int, seed: int, str
     return deposits
 
 
-def sample_indirect_vpls(scene: mi.Scene, count: int, max_depth: int, seed: int) -> tuple[dict, int]:
+def sample_indirect_vpls(scene: mi.Scene, table: EmitterTable, count: int, max_depth: int,
+                         seed: int) -> tuple[dict, int]:
     """Indirect VPLs by particle tracing (module docstring); returns fields and the number of paths."""
     chunks: list[dict] = []
     deposited = 0
     paths = 0
     batch = max(count, 1024)
     for attempt in range(16):
-        got = _trace_particles(scene, batch, max_depth, seed, stream=2 + attempt)
+        got = _trace_particles(scene, table, batch, max_depth, seed, stream=2 + attempt)
         paths += batch
         chunks += got
         deposited += sum(dr.width(c["beta"]) for c in got)
@@ -290,10 +356,16 @@ def _concat(parts: list):
 def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int) -> VPLs:
     """All n VPLs of a scene, deterministic for a given seed (direct first, then indirect)."""
     n_direct, n_indirect = split_budget(num_vpls, max_depth)
-    parts = [sample_direct_vpls(scene, n_direct, seed)]
+    table = emitter_table(scene)
+    if not (table.power > 0).any():
+        from .progress import warn
+
+        warn("the scene's emitters emit no power: the image is black")
+    parts = [sample_direct_vpls(scene, table, n_direct, seed)]
+    n_direct = dr.width(parts[0]["kind"])
     paths = 0
-    if n_indirect > 0:
-        ind, paths = sample_indirect_vpls(scene, n_indirect, max_depth, seed)
+    if n_indirect > 0 and (table.power > 0).any():
+        ind, paths = sample_indirect_vpls(scene, table, n_indirect, max_depth, seed)
         if ind:
             parts.append(ind)
     fields = {k: _concat([p[k] for p in parts]) for k in parts[0]}
