@@ -112,11 +112,11 @@ class Settings:
 
 def full_settings() -> Settings:
     return Settings(
-        mode="full", resolution=(320, 180), spp=4, num_vpls=100_000, max_depth=8, scenes=list(SCENES),
+        mode="full", resolution=(320, 180), spp=2, num_vpls=100_000, max_depth=8, scenes=list(SCENES),
         ls_columns=[100, 300, 1000],
         mrcs_rows=[300, 600], mrcs_columns=[300, 1000, 3000],
         lc_errors=[0.01, 0.002], lc_max_cut=[300, 1000, 3000],
-        converged_spp=256,
+        converged_spp=256, extend_steps=1, max_render_factor=10.0,
         scaling_vpls=[10_000, 30_000, 100_000, 300_000], scaling_vpls_resolution=(160, 90),
         scaling_vpls_spp=1,
         scaling_resolutions=[(80, 45), (160, 90), (320, 180)],
@@ -716,17 +716,23 @@ def figure1(runner: Runner) -> dict[str, Any]:
     order = np.asarray(slices.order).astype(np.uint32)
     A = TransportMatrix(scene, gp, integ.last_vpls, integ.clamp, integ.max_depth)
     M = A.rows(mi.UInt32(order), stage="figure 1")
-    pic = matrix_picture(M, np.asarray(integ.last_assign), max_height=max(900, M.shape[0]))
+    # Columns that are zero on the whole crop (VPLs occluded from all of it) carry no structure: drop them.
+    nonzero = np.any(M != 0, axis=(0, 2))
+    n_all = M.shape[1]
+    M = M[:, nonzero]
+    pic = matrix_picture(M, np.asarray(integ.last_assign)[nonzero], max_height=max(900, M.shape[0]))
     fy = max(1, int(np.ceil(M.shape[0] / max(900, M.shape[0]))))
     bounds = [int(o) / fy for o in np.asarray(slices.offsets)[1:-1]]
     caption = (f"A of a {c}x{c} crop at ({x0}, {y0}) of {rel} ({w}x{h}, 1 spp): {M.shape[0]} rows x "
-               f"{M.shape[1]} VPLs; {slices.count} slices (max_slice_size {s.fig1_max_slice_size}), "
+               f"{M.shape[1]} nonzero of {n_all} VPLs; {slices.count} slices (max_slice_size "
+               f"{s.fig1_max_slice_size}), "
                f"{int(np.max(np.asarray(integ.last_assign))) + 1} global clusters")
     figures.transport_matrix(runner.out / "fig1.png", pic, bounds, crop,
                              slice_map_picture(slices.slice_id, gp), caption)
     secs = time.perf_counter() - t0
     print(f"[fig1] {caption} ({secs:.1f} s)", flush=True)
-    return {"caption": caption, "seconds": secs, "rows": int(M.shape[0]), "vpls": int(M.shape[1]),
+    return {"caption": caption, "seconds": secs, "rows": int(M.shape[0]), "vpls": n_all,
+            "nonzero_vpls": int(M.shape[1]),
             "slices": int(slices.count)}
 
 

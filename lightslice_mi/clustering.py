@@ -63,6 +63,10 @@ DEFAULT_BINS = 32
 _REL_COST_EPS = 1e-6
 #: Local row loops with at most this many rows are unrolled in Python (one fused kernel).
 _UNROLL_ROWS = 16
+#: Default of ``refine_clusters(min_local_share=...)``.
+DEFAULT_MIN_LOCAL_SHARE = 1e-3
+#: Default of ``refine_clusters(cut_sample=...)``.
+DEFAULT_CUT_SAMPLE = 64
 #: Default memory budget (bytes) for the per-batch refinement state.
 DEFAULT_BATCH_BYTES = 2_000_000_000
 
@@ -161,6 +165,14 @@ def _for_rows(nr: int, state: tuple, body):
     return tuple(out[1:])
 
 
+#: Copy the compact columns back into permutation order once the split steps have visited this many
+#: times the number of compact columns since the last copy (the copy costs about one such visit).
+_REORDER_FRACTION = 2.0
+#: Bin sums of cut-search samples up to this many columns are added on the host (bigger ones, e.g.
+#: ``cut_sample=0``, are sorted and summed on the device).
+_HOST_SAMPLE_MAX = 1 << 17
+#: uint64 words (2 floats each) summed per loop in the chunked range sums.
+_SUM_WORDS = 7
 #: Entries per lane of the chunked segment reductions.
 _CHUNK = 32
 #: Set to True to synchronise and time every phase of a split step (stats "prof_*"); slows things down.
@@ -343,7 +355,7 @@ def initial_clusters(R: mi.TensorXf, num_clusters: int, seed: int, proj_dim: int
     total = float(_np(dr.gather(mi.Float64, cdf, mi.UInt32(n - 1)))[0])
     target = _f64(rng.random(int(num_clusters)) * total)
     drawn = dr.binary_search(0, n - 1, lambda i: dr.gather(mi.Float64, cdf, i) <= target)
-    centres = np.unique(_np(drawn))
+    centres = np.unique(_np(mi.UInt32(drawn)))  # (a Python int when n == 1)
     centres = centres[nonzero[centres]]  # (a zero-width cdf step cannot be hit, but be safe)
     C = len(centres)
 
@@ -480,7 +492,8 @@ def _splittable(w_iq: mi.Float, B: int, n: int, min_share: float) -> mi.Bool:
     i_l = dr.arange(mi.UInt32, B * n) // n
     ex = dr.reinterpret_array(mi.UInt32, w_iq) >> 23  # biased exponent: w < 2^(ex - 126)
     hist = dr.zeros(mi.UInt32, B * 256)
-    dr.scatter_reduce(dr.ReduceOp.Add, hist, mi.UInt32(1), i_l * 256 + ex, flag)
+    # integer atomics: order-independent; "Direct" measured fastest for this histogram
+    dr.scatter_reduce(dr.ReduceOp.Add, hist, mi.UInt32(1), i_l * 256 + ex, flag, mode=dr.ReduceMode.Direct)
     tot = _np(dr.block_sum(mi.Float64(w_iq), n)).astype(np.float64)
     upper = _np(hist).astype(np.float64).reshape(B, 256) * np.exp2(np.arange(256) - 126.0)[None, :]
     e_cut = (np.cumsum(upper, axis=1) <= min_share * tot[:, None]).sum(1)  # exclude exponents < e_cut
@@ -489,7 +502,7 @@ def _splittable(w_iq: mi.Float, B: int, n: int, min_share: float) -> mi.Bool:
     return flag
 
 
-def _plan_batches(gl: _Global, rows: np.ndarray, min_share: float, budget_bytes: int) -> list:
+def _plan_batches(gl: _Global, rows: np.ndarray, min_share: float, budget_bytes: int):
     """Greedy batches of consecutive slices whose refinement state fits ``budget_bytes``.
 
     A pre-pass counts the splittable columns E_i of every slice (local norms from the per-row norms);
@@ -501,10 +514,14 @@ def _plan_batches(gl: _Global, rows: np.ndarray, min_share: float, budget_bytes:
     npk = (3 * nr + 2) // 2
     chunk = int(max(1, min(nsl, 400_000_000 // (12 * n))))
     E = np.zeros(nsl, np.int64)
+    cache = {}
     for a in range(0, nsl, chunk):
         b = min(nsl, a + chunk)
-        flag = _splittable(_local_norms(gl, rows[a:b]), b - a, n, min_share)
+        w = _local_norms(gl, rows[a:b])
+        flag = _splittable(w, b - a, n, min_share)
         E[a:b] = _np(dr.block_sum(mi.UInt32(flag), n)).astype(np.int64)
+        if a == 0 and b == nsl:
+            cache[(a, b)] = (w, flag)  # reused if all slices end up in one batch
     cost = 28 * n + E * (8 * npk + 12)
     out, a = [], 0
     while a < nsl:
@@ -514,7 +531,7 @@ def _plan_batches(gl: _Global, rows: np.ndarray, min_share: float, budget_bytes:
             b += 1
         out.append((a, b))
         a = b
-    return out
+    return out, {k: v for k, v in cache.items() if k in out}
 
 
 def _unpack(v: mi.UInt64):
@@ -576,14 +593,26 @@ def _range_sums(cP: _Packed, dim: int, idx: mi.UInt32 | None, starts: np.ndarray
         return pos if idx is None else dr.gather(mi.UInt32, idx, pos)
 
     if cP.split:
-        def body(k, *acc):
-            vals = cP.floats(entry(cst + k))
-            return (k + 1, *[acc[d] + mi.Float64(vals[d]) for d in range(nd)])
+        # a few words per loop: many float64 loop variables spill registers and run several times
+        # slower than the same work in two or three loops; results land in one array (one transfer)
+        csum_dr = dr.empty(mi.Float64, C * nd)
+        lane_c = dr.arange(mi.UInt32, C)
+        for m0 in range(0, cP.npk, _SUM_WORDS):
+            ms = list(range(m0, min(cP.npk, m0 + _SUM_WORDS)))
+            ds = [d for m in ms for d in (2 * m, 2 * m + 1) if d < nd]
 
-        res = dr.while_loop((dr.zeros(mi.UInt32, C), *[dr.zeros(mi.Float64, C) for _ in range(nd)]),
-                            lambda k, *a: k < clen, body)
-        dr.eval(res[1:])
-        csum = np.stack([_np(a) for a in res[1:]], axis=1).astype(np.float64)
+            def body(k, *acc, ms=ms, ds=ds):
+                e = entry(cst + k)
+                vals = []
+                for m in ms:
+                    vals.extend(_unpack(cP.word(e, m)))
+                return (k + 1, *[acc[j] + mi.Float64(vals[j]) for j in range(len(ds))])
+
+            res = dr.while_loop((dr.zeros(mi.UInt32, C), *[dr.zeros(mi.Float64, C) for _ in ds]),
+                                lambda k, *a: k < clen, body)
+            for j, d in enumerate(ds):
+                dr.scatter(csum_dr, res[1 + j], lane_c * nd + d)
+        csum = _np(csum_dr).astype(np.float64).reshape(C, nd)
     else:
         lane = dr.arange(mi.UInt32, C * nd)
         ci = lane // nd
@@ -621,7 +650,7 @@ class _Batch:
     """
 
     def __init__(self, gl: _Global, slices_b: np.ndarray, n_slices: int, rows_b: np.ndarray, budget: int,
-                 seed: int, nbins: int, min_share: float, sample: int, stats: dict):
+                 seed: int, nbins: int, min_share: float, sample: int, stats: dict, pre=None):
         self.gl, self.slices_b, self.n_slices = gl, slices_b, n_slices
         self.budget, self.seed, self.nbins, self.stats = budget, int(seed), int(nbins), stats
         self.sample = int(sample)
@@ -634,8 +663,10 @@ class _Batch:
                 f"refine_clusters: batch of {B} slices x {n} columns too large; lower batch_slices")
         self.rl_dr = _u32(rows_b.reshape(-1))  # global rows of each slice's local matrix
         tk = [t0, time.process_time()]
-        w_iq = _local_norms(gl, rows_b)
-        flag = _splittable(w_iq, B, n, float(min_share))
+        w_iq, flag = pre if pre is not None else (None, None)
+        if w_iq is None:
+            w_iq = _local_norms(gl, rows_b)
+            flag = _splittable(w_iq, B, n, float(min_share))
         _tick(stats, "setup_norms", tk)
         nzc, nz_before = self._layout(flag)
         _tick(stats, "setup_layout", tk)
@@ -684,13 +715,16 @@ class _Batch:
             raise LightsliceError(f"refine_clusters: {E} x {dim} local entries exceed 32-bit indexing; "
                                   "lower batch_slices")
         self.E = E
+        cP = _Packed(dim, E)
+        self.cP, self.npk = cP, cP.npk
+        if E == 0:  # no splittable column in the whole batch
+            self.cq, self.cw, self.sp = mi.UInt32(), mi.Float(), mi.UInt32()
+            self.cbase = np.zeros(self.B, np.int64)
+            return
         ci = idx // n
         self.cq = idx - ci * n
         self.cw = dr.gather(mi.Float, w_iq, idx)
         self.sp = dr.arange(mi.UInt32, E)
-        # packed local columns (see _Packed)
-        cP = _Packed(dim, E)
-        self.cP, self.npk = cP, cP.npk
         R_arr = self.gl.R.array
 
         def coord(ce, pe, we, d):
@@ -704,14 +738,14 @@ class _Batch:
             return (mi.UInt64(dr.reinterpret_array(mi.UInt32, lo))
                     | (mi.UInt64(dr.reinterpret_array(mi.UInt32, hi)) << 32))
 
-        if E and cP.split:
+        if cP.split:
             # one lane per entry computes all its words: the index gathers are shared
             pe = dr.gather(mi.UInt32, self.gl.order, self.cq)  # column index p
             for m in range(cP.npk):
                 d0, d1 = mi.UInt32(2 * m), mi.UInt32(2 * m + 1)
                 cP.words.append(pack(coord(ci, pe, self.cw, d0), coord(ci, pe, self.cw, d1)))
             dr.eval(cP.words)
-        elif E:
+        else:
             lane = dr.arange(mi.UInt32, E * cP.npk)
             m = lane // cP.E_op
             e = lane - m * cP.E_op
@@ -721,7 +755,7 @@ class _Batch:
             cP.flat = pack(coord(ce, pe, we, 2 * m), coord(ce, pe, we, 2 * m + 1))
             dr.eval(cP.flat)
         dr.eval(self.cq, self.cw, self.sp)
-        counts = np.bincount(_np(ci), minlength=self.B) if E else np.zeros(self.B, np.int64)
+        counts = _np(dr.block_sum(mi.UInt32(flag), n)).astype(np.int64)
         self.cbase = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
 
     def _init_table(self, nzc: np.ndarray, W0: np.ndarray, S0: np.ndarray) -> None:
@@ -746,6 +780,7 @@ class _Batch:
         self.cost[:, :cG] = _cost(W0, S0, nzc)
         self.ncl = np.full(B, cG, np.int64)
         self.nrep = np.full(B, gl.rep_init, np.int64)
+        self._since_reorder = 0
 
     # -- refinement ------------------------------------------------------------------------------
     def refine(self) -> None:
@@ -758,6 +793,8 @@ class _Batch:
             act = np.nonzero((self.nrep < self.budget) & (self.cost[rows, kbest] > 0))[0]
             if len(act) == 0:
                 break
+            if self._since_reorder > _REORDER_FRACTION * self.E:
+                self._reorder()
             self._split(step, act, kbest[act])
             step += 1
         self.stats["steps"] = max(self.stats["steps"], step)
@@ -830,17 +867,25 @@ class _Batch:
         jj = mi.UInt32(dr.floor(mi.Float64(j) * mi.Float64(nz_l) / mi.Float64(ns_l)))
         s_tidx_dr = dr.gather(mi.UInt32, _u32(seg_start), sseg) + jj  # T index of each sampled column
         skey = dr.gather(mi.UInt32, binT, s_tidx_dr) + sseg * nbins
-        dr.eval(skey)
-        _tick(st, "sample_a", tk)
-        sperm = dr.argsort(skey)
-        scnt = dr.zeros(mi.UInt32, A * nbins)
-        dr.scatter_reduce(dr.ReduceOp.Add, scnt, mi.UInt32(1), skey)
-        s_e = dr.gather(mi.UInt32, eT, dr.gather(mi.UInt32, s_tidx_dr, sperm))  # sample, sorted by (seg, bin)
-        dr.eval(scnt, s_e)
-        scnt_np = _np(scnt).astype(np.int64).reshape(A, nbins)
-        _tick(st, "sample_b", tk)
-        slot_start = np.concatenate([[0], np.cumsum(scnt_np.reshape(-1))[:-1]])
-        bsum = _range_sums(self.cP, dim, s_e, slot_start, scnt_np.reshape(-1)).reshape(A, nbins, dim + 1)
+        if self.cP.split and NS <= _HOST_SAMPLE_MAX:
+            # a small sample (<= A x `sample` columns): fetch its coordinates and add them per
+            # (cluster, bin) on the host, in sample order (deterministic)
+            vals = self.cP.floats(dr.gather(mi.UInt32, eT, s_tidx_dr))[:dim + 1]
+            dr.eval(skey, vals)
+            key_np = _np(skey).astype(np.int64)
+            V = np.stack([_np(v) for v in vals], axis=1).astype(np.float64)  # (NS, dim+1)
+            scnt_np = np.bincount(key_np, minlength=A * nbins).reshape(A, nbins)
+            bsum = np.stack([np.bincount(key_np, weights=V[:, d], minlength=A * nbins)
+                             for d in range(dim + 1)], axis=1).reshape(A, nbins, dim + 1)
+        else:
+            sperm = dr.argsort(skey)
+            scnt = dr.zeros(mi.UInt32, A * nbins)
+            dr.scatter_reduce(dr.ReduceOp.Add, scnt, mi.UInt32(1), skey)
+            s_e = dr.gather(mi.UInt32, eT, dr.gather(mi.UInt32, s_tidx_dr, sperm))  # sorted by (seg, bin)
+            dr.eval(scnt, s_e)
+            scnt_np = _np(scnt).astype(np.int64).reshape(A, nbins)
+            slot_start = np.concatenate([[0], np.cumsum(scnt_np.reshape(-1))[:-1]])
+            bsum = _range_sums(self.cP, dim, s_e, slot_start, scnt_np.reshape(-1)).reshape(A, nbins, dim + 1)
         _tick(st, "sample", tk)
 
         # 4. best cut: minimise cost(left) + cost(right) over bin boundaries with both sides non-empty
@@ -906,7 +951,37 @@ class _Batch:
         self.ncl[a] += 1
         self.nrep[a] += 1
         st["entries_visited"] += T
+        self._since_reorder += T
         _tick(st, "table", tk)
+
+    def _reorder(self) -> None:
+        """Store the compact columns in their current permutation order (then ``sp`` = identity).
+
+        Partitions scatter a cluster's columns over its former range; copying them back into position
+        order (plain gathers into lane-indexed arrays, no scatters) makes the split kernels read every
+        range sequentially again. Word by word, so the extra memory is one word array.
+        """
+        if self.E == 0:
+            return
+        tk = [time.perf_counter(), time.process_time()]
+        sp, cP = self.sp, self.cP
+        if cP.split:
+            for m in range(cP.npk):
+                cP.words[m] = dr.gather(mi.UInt64, cP.words[m], sp)
+                dr.eval(cP.words[m])
+        else:
+            lane = dr.arange(mi.UInt32, self.E * cP.npk)
+            m = lane // cP.E_op
+            src = m * cP.E_op + dr.gather(mi.UInt32, sp, lane - m * cP.E_op)
+            cP.flat = dr.gather(mi.UInt64, cP.flat, src)
+            dr.eval(cP.flat)
+        self.cq = dr.gather(mi.UInt32, self.cq, sp)
+        self.cw = dr.gather(mi.Float, self.cw, sp)
+        self.sp = dr.arange(mi.UInt32, self.E)
+        dr.eval(self.cq, self.cw, self.sp)
+        self._since_reorder = 0
+        self.stats["reorders"] = self.stats.get("reorders", 0) + 1
+        _tick(self.stats, "reorder", tk)
 
     def _project(self, seg_start, nz, eT, wT, dir_dr):
         """t_p = L_p . dir / ||L_p|| for the T columns, and min/max of t per segment.
@@ -1114,19 +1189,20 @@ def _run(R, rows: np.ndarray, assign, budget: int, seed: int, num_reps: int, bat
     sample = int(sample) if int(sample) > 0 else 2**31  # 0: search the cut on all columns
     if batch_slices is None:
         t1 = time.perf_counter()
-        batches = _plan_batches(gl, rows, min_share, DEFAULT_BATCH_BYTES)
+        batches, cache = _plan_batches(gl, rows, min_share, DEFAULT_BATCH_BYTES)
         stats["t_plan"] = time.perf_counter() - t1
     else:
         if int(batch_slices) < 1:
             raise LightsliceError(f"refine_clusters: batch_slices must be >= 1, got {batch_slices!r}")
         bs = int(batch_slices)
         batches = [(a, min(nsl, a + bs)) for a in range(0, nsl, bs)]
+        cache = {}
     stats["t_setup"] += time.perf_counter() - t0
     num_cl = np.zeros(nsl, np.int64)
     assignment = np.zeros((nsl, gl.n), np.uint32) if want_assign else None
     for a, b in batches:
         batch = _Batch(gl, np.arange(a, b), nsl, rows[a:b], int(budget), seed, nbins, min_share, sample,
-                       stats)
+                       stats, cache.pop((a, b), None))
         batch.refine()
         if want_assign:
             assignment[a:b] = batch.assignment()
@@ -1143,7 +1219,7 @@ def _run(R, rows: np.ndarray, assign, budget: int, seed: int, num_reps: int, bat
 
 def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, num_clusters_per_slice: int,
                     seed: int, batch_slices: int | None = None, num_reps: int = 1, nbins: int = DEFAULT_BINS,
-                    min_local_share: float = 0.0, cut_sample: int = 0,
+                    min_local_share: float = DEFAULT_MIN_LOCAL_SHARE, cut_sample: int = DEFAULT_CUT_SAMPLE,
                     return_assignment: bool = False) -> PerSliceClusters:
     """Per-Slice Cluster Refinement + Per-Slice Reconstruction representatives, all slices in lock step.
 
@@ -1159,15 +1235,25 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
     Clusters whose columns all have ||R_j|| = 0 get none. A budget below the number of initial
     clusters leaves the initial clusters unchanged (clusters are never merged).
 
+    Two approximations, on by default, make the refinement several times cheaper; neither affects
+    unbiasedness (any partition of the columns gives an unbiased estimator, and weights are exact):
+    ``min_local_share`` leaves the locally faintest columns of a slice (together <= that share of
+    sum_p ||L_p^i||) in their global cluster like zero-L columns, and ``cut_sample`` searches the cut
+    of a cluster with more columns than that on a systematic sample of them (the two parts' W and S
+    are still exact). Set both to 0 for the exact algorithm.
+
     Args:
         R: reduced matrix (r, n, 3).
         neighbors: (r, k) int array of neighbour slices (see :func:`lightslice_mi.slicing.neighbors`).
         assign: (n,) global cluster ids 0..c-1 (from :func:`initial_clusters`).
         num_clusters_per_slice: budget of clusters with a representative per slice.
         seed: random seed (results do not depend on ``batch_slices``).
-        batch_slices: slices refined together; default keeps the state under ~1.5 GB.
+        batch_slices: slices refined together; default: as many as keep the state under
+            ``DEFAULT_BATCH_BYTES`` (2 GB), planned from the slices' splittable column counts.
         num_reps: s, representatives per cluster (= gather points per pixel).
         nbins: bins of the cut search.
+        min_local_share: share of the local norm left unsplit per slice (0: only exact zeros).
+        cut_sample: columns on which the cut of a large cluster is searched (0: all columns).
         return_assignment: also return the (r, n) per-slice cluster ids (small problems only).
     """
     r, n = _shape_rn(R)
@@ -1203,12 +1289,38 @@ def select_representatives_global(R: mi.TensorXf, assign: mi.UInt32, num_reps: i
     return _run(R, rows, assign, 0, seed, num_reps, 1, DEFAULT_BINS, False)
 
 
-def split_clusters_global(R: mi.TensorXf, assign: mi.UInt32, target_count: int, seed: int,
-                          nbins: int = DEFAULT_BINS) -> tuple[mi.UInt32, int]:
-    """MRCS top-down splitting: split the highest-cost cluster (cost on all rows of R) until
-    ``target_count`` clusters with nonzero weight exist or every cost is 0.
+def _projected_matrix(R: mi.TensorXf, proj_dim: int, seed: int) -> mi.TensorXf:
+    """(ceil(D/3), n, 3) tensor whose column p is ||R_p|| * (count-sketch projection of R̄_p to D dims):
+    the reduced columns in D dimensions with exact norms, as MRCS clusters them."""
+    r, n = _shape_rn(R)
+    w = column_norms(R)
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x3C])
+    P, D = _count_sketch(R, w, int(proj_dim), rng)
+    rows = -(-D // 3)
+    lane = dr.arange(mi.UInt32, rows * n * 3)
+    j = lane // (3 * n)
+    rem = lane - j * (3 * n)
+    p = rem // 3
+    d = j * 3 + (rem - p * 3)
+    v = dr.gather(mi.Float, P, d * n + p, d < D) * dr.gather(mi.Float, w, p)
+    out = mi.TensorXf(dr.select(d < D, v, 0.0), (rows, n, 3))
+    dr.eval(out)
+    return out
 
-    The per-slice kernels applied to a single "slice" whose local matrix is all of R.
+
+def split_clusters_global(R: mi.TensorXf, assign: mi.UInt32, target_count: int, seed: int,
+                          nbins: int = DEFAULT_BINS, proj_dim: int | None = 48,
+                          min_local_share: float = DEFAULT_MIN_LOCAL_SHARE,
+                          cut_sample: int = DEFAULT_CUT_SAMPLE) -> tuple[mi.UInt32, int]:
+    """MRCS top-down splitting: split the highest-cost cluster until ``target_count`` clusters with
+    nonzero weight exist or every cost is 0.
+
+    The per-slice kernels applied to a single "slice" whose local matrix is all of R. As in the MRCS
+    authors' code the columns are first randomly projected to ``proj_dim`` dimensions (exact norms
+    kept; ``None``: use all 3r coordinates, much slower for large r); ``min_local_share`` and
+    ``cut_sample`` as in :func:`refine_clusters` (0 and 0 for the exact algorithm). Only the
+    partition comes from the projection: draw representatives with
+    :func:`select_representatives_global` on the original R.
 
     Returns:
         (assign, count): new cluster ids (n,) in 0..count-1 (ids of ``assign`` are kept, new clusters
@@ -1217,7 +1329,13 @@ def split_clusters_global(R: mi.TensorXf, assign: mi.UInt32, target_count: int, 
     r, n = _shape_rn(R)
     if int(target_count) < 1:
         raise LightsliceError(f"split_clusters_global: target_count must be >= 1, got {target_count!r}")
+    if proj_dim is not None and int(proj_dim) < 1:
+        raise LightsliceError(f"split_clusters_global: proj_dim must be >= 1 or None, got {proj_dim!r}")
+    if proj_dim is not None and 3 * r > int(proj_dim):
+        R = _projected_matrix(R, int(proj_dim), seed)
+        r = R.shape[0]
     rows = np.arange(r, dtype=np.int64)[None, :]
-    res = _run(R, rows, assign, int(target_count), seed, 1, 1, int(nbins), True)
+    res = _run(R, rows, assign, int(target_count), seed, 1, 1, int(nbins), True, float(min_local_share),
+               int(cut_sample))
     a = res.assignment[0]
     return mi.UInt32(a), int(a.max()) + 1

@@ -9,9 +9,9 @@ a slice S_i, i.e. a block of rows of A whose lighting is likely similar.
 rows form the reduced matrix R (r x n), a stratified sample of A.
 
 The kd-tree is built level by level with a few Dr.Jit kernels per level over all points (per-node
-bounding boxes by ``dr.scatter_reduce`` min/max, a stable partition by prefix sums), never with a Python
-loop over nodes or points. Nodes are contiguous ranges of a permutation of the points, so each slice
-is a contiguous range of :attr:`Slices.order`.
+bounding boxes by a chunked scan and ``dr.scatter_reduce`` min/max of the chunks, a stable partition by
+prefix sums), never with a Python loop over nodes or points. Nodes are contiguous ranges of a
+permutation of the points, so each slice is a contiguous range of :attr:`Slices.order`.
 """
 
 from __future__ import annotations
@@ -113,6 +113,50 @@ def _segment_sum64(values: mi.Float, starts: np.ndarray, ends: np.ndarray) -> np
     return pre_np[ends] - pre_np[starts]
 
 
+def _u32(a) -> mi.UInt32:
+    return mi.UInt32(np.ascontiguousarray(a, dtype=np.uint32))
+
+
+#: Points per lane of the per-node bounding-box scan.
+_BOX_CHUNK = 256
+
+
+def _segment_bounds(coords: list, seg_start: np.ndarray, sizes: np.ndarray):
+    """(K, 6) min and max of the 6 coordinates over K contiguous segments of the evaluated arrays.
+
+    One lane scans a chunk of <= _BOX_CHUNK points of one segment, then the few chunk results are
+    min/max-scattered per segment: exact and order-independent, without the contention of every
+    point atomically updating the same node (the top levels hold all points in one or two nodes).
+    """
+    nch = (sizes + _BOX_CHUNK - 1) // _BOX_CHUNK
+    cseg = np.repeat(np.arange(len(sizes)), nch)
+    k = np.arange(int(nch.sum())) - np.repeat(np.concatenate([[0], np.cumsum(nch)[:-1]]), nch)
+    cst = seg_start[cseg] + k * _BOX_CHUNK
+    clen = np.minimum(_BOX_CHUNK, sizes[cseg] - k * _BOX_CHUNK)
+    C = len(cseg)
+    cst_dr, clen_dr = _u32(cst), _u32(clen)
+
+    def body(j, *st):
+        i = cst_dr + j
+        v = [dr.gather(mi.Float, c, i) for c in coords]
+        return (j + 1, *[dr.minimum(st[d], v[d]) for d in range(6)],
+                *[dr.maximum(st[6 + d], v[d]) for d in range(6)])
+
+    init = ([dr.full(mi.Float, np.inf, C) for _ in range(6)]
+            + [dr.full(mi.Float, -np.inf, C) for _ in range(6)])
+    res = dr.while_loop((dr.zeros(mi.UInt32, C), *init), lambda j, *st: j < clen_dr, body)
+    K = len(sizes)
+    lo = [dr.full(mi.Float, np.inf, K) for _ in range(6)]
+    hi = [dr.full(mi.Float, -np.inf, K) for _ in range(6)]
+    cseg_dr = _u32(cseg)
+    for d in range(6):
+        dr.scatter_reduce(dr.ReduceOp.Min, lo[d], res[1 + d], cseg_dr)
+        dr.scatter_reduce(dr.ReduceOp.Max, hi[d], res[7 + d], cseg_dr)
+    dr.eval(lo, hi)
+    return (np.stack([a.numpy() for a in lo], 1).astype(np.float64),
+            np.stack([a.numpy() for a in hi], 1).astype(np.float64))
+
+
 def build_slices(x6d, valid, max_slice_size: int) -> Slices:
     """Matrix Slicing: top-down 6D kd-tree until every leaf has <= ``max_slice_size`` points.
 
@@ -142,7 +186,9 @@ def build_slices(x6d, valid, max_slice_size: int) -> Slices:
                       mi.UInt32(), np.zeros(1, np.int64), 0)
     Xv = [dr.gather(mi.Float, c, idx) for c in X]
     dr.eval(Xv)
-    perm = dr.arange(mi.UInt32, mv)  # position in node order -> index into Xv
+    # node order: perm[position] = index of the point among the valid ones; the coordinates Xv are
+    # permuted along with it, so that each node is a contiguous range of both
+    perm = dr.arange(mi.UInt32, mv)
     starts = np.zeros(1, np.int64)
     counts = np.array([mv], np.int64)
     levels = 0
@@ -161,15 +207,10 @@ def build_slices(x6d, valid, max_slice_size: int) -> Slices:
         local = dr.arange(mi.UInt32, total) - dr.gather(mi.UInt32, seg_start_dr, seg)
         pos = dr.gather(mi.UInt32, mi.UInt32(starts[sp].astype(np.uint32)), seg) + local
         pid = dr.gather(mi.UInt32, perm, pos)
-        coords = [dr.gather(mi.Float, Xv[d], pid) for d in range(6)]
-        lo = [dr.full(mi.Float, np.inf, k) for _ in range(6)]
-        hi = [dr.full(mi.Float, -np.inf, k) for _ in range(6)]
-        for d in range(6):
-            dr.scatter_reduce(dr.ReduceOp.Min, lo[d], coords[d], seg)
-            dr.scatter_reduce(dr.ReduceOp.Max, hi[d], coords[d], seg)
-        dr.eval(pid, coords, lo, hi)
-        lo_np = np.stack([a.numpy() for a in lo], 1).astype(np.float64)
-        hi_np = np.stack([a.numpy() for a in hi], 1).astype(np.float64)
+        # coordinates are kept in node order (Xv[d][position]): reading a node is sequential
+        coords = [dr.gather(mi.Float, Xv[d], pos) for d in range(6)]
+        dr.eval(pid, coords)
+        lo_np, hi_np = _segment_bounds(coords, seg_start, sizes_sp)
         ext = hi_np - lo_np
         axis = np.argmax(ext, axis=1)
         rows = np.arange(k)
@@ -185,28 +226,34 @@ def build_slices(x6d, valid, max_slice_size: int) -> Slices:
         half_size = dr.gather(mi.UInt32, mi.UInt32((sizes_sp // 2).astype(np.uint32)), seg)
         centre_seg = dr.gather(mi.Float, mi.Float(centre), seg)
 
+        seg_last = _u32(seg_start + sizes_sp - 1)
+
         def left_flags(halves_np, coord_axis=coord_axis, half_size=half_size, centre_seg=centre_seg,
-                       seg=seg, local=local, k=k):
+                       seg=seg, local=local, seg_last=seg_last, seg_start_dr=seg_start_dr):
+            """Left flags, their exclusive prefix sum and the left count of every node (no atomics:
+            a node's count is a difference of the prefix sum, and the top nodes hold all points)."""
             h = dr.gather(mi.Bool, mi.Bool(halves_np), seg)
             left = dr.select(h, local < half_size, coord_axis < centre_seg)
-            nleft = dr.zeros(mi.UInt32, k)
-            dr.scatter_reduce(dr.ReduceOp.Add, nleft, mi.UInt32(left), seg)
-            dr.eval(left, nleft)
-            return left, nleft.numpy().astype(np.int64)
+            pre = dr.prefix_sum(mi.UInt32(left))
+            dr.eval(left, pre)
+            end = dr.gather(mi.UInt32, pre, seg_last) + mi.UInt32(dr.gather(mi.Bool, left, seg_last))
+            nleft = end - dr.gather(mi.UInt32, pre, seg_start_dr)
+            return left, pre, nleft.numpy().astype(np.int64)
 
-        left, nleft = left_flags(halves)
+        left, pre, nleft = left_flags(halves)
         bad = (nleft == 0) | (nleft == sizes_sp)
         if bad.any():  # the centre cut left one side empty (float rounding): split those by halves
-            left, nleft = left_flags(halves | bad)
+            left, pre, nleft = left_flags(halves | bad)
         # Stable partition of every node's range: left points first, in their current order.
-        pre = dr.prefix_sum(mi.UInt32(left))
         rank_left = pre - dr.gather(mi.UInt32, pre, dr.gather(mi.UInt32, seg_start_dr, seg))
         nleft_seg = dr.gather(mi.UInt32, mi.UInt32(nleft.astype(np.uint32)), seg)
         new_local = dr.select(left, rank_left, nleft_seg + local - rank_left)
         new_pos = dr.gather(mi.UInt32, mi.UInt32(starts[sp].astype(np.uint32)), seg) + new_local
         dr.eval(new_pos)
         dr.scatter(perm, pid, new_pos)
-        dr.eval(perm)
+        for d in range(6):
+            dr.scatter(Xv[d], coords[d], new_pos)
+        dr.eval(perm, Xv)
         # Children replace their parent in place, so nodes stay sorted by start.
         reps = np.where(split, 2, 1)
         new_starts = np.repeat(starts, reps)
@@ -226,7 +273,7 @@ def build_slices(x6d, valid, max_slice_size: int) -> Slices:
     dr.scatter(slice_id, sid_pos, order)
     centers = np.zeros((r, 6))
     for d in range(6):
-        centers[:, d] = _segment_sum64(dr.gather(mi.Float, Xv[d], perm), offsets[:-1], offsets[1:]) / counts
+        centers[:, d] = _segment_sum64(Xv[d], offsets[:-1], offsets[1:]) / counts  # Xv is in node order
     dr.eval(slice_id, order)
     return Slices(slice_id, r, centers, counts, order, offsets, levels)
 

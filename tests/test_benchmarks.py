@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import SCENES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,8 +62,7 @@ def test_table2_outputs(quick_run) -> None:
 def test_figures_exist(quick_run) -> None:
     out, _ = quick_run
     names = ["fig1.png", "scaling.png", "scaling.md", "scaling.json"]
-    for rel in QUICK_SCENES:
-        key = Path(rel).parent.name if Path(rel).stem == "scene" else f"{Path(rel).parent.name}-{Path(rel).stem}"
+    for key in ("sponza-sunsky", "staircase2"):  # benchmarks.run.scene_key of QUICK_SCENES
         names += [f"fig3_{key}.png", f"fig4_{key}.png", f"fig5_{key}.png"]
     for name in names:
         path = out / name

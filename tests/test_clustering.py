@@ -212,7 +212,7 @@ def test_refine_to_singletons_is_exact():
     R = mi.TensorXf(Rn)
     nb = SL.neighbors(rng.random((r, 6)), 2)
     assign, _ = CL.initial_clusters(R, 5, seed=0)
-    res = CL.refine_clusters(R, nb, assign, n + 10, seed=1, num_reps=2)
+    res = CL.refine_clusters(R, nb, assign, n + 10, seed=1, num_reps=2, min_local_share=0, cut_sample=0)
     assert (res.num_clusters == n).all() and res.c_max == n
     col = res.rep_col.numpy().reshape(r, n, 2)
     w = res.rep_weight.numpy().reshape(r, n, 2)
@@ -235,14 +235,16 @@ def test_budget_below_initial_keeps_global_clusters(scene):
         np.testing.assert_array_equal(res.assignment[i], g)
 
 
-def test_unbiased_reconstruction():
+@pytest.mark.parametrize("exact", [True, False])
+def test_unbiased_reconstruction(exact):
     sc = Scene(m=600, n=500, seed=3, max_slice=40, rooms=3, cross=0.02)
     assign, _ = CL.initial_clusters(sc.R, 12, seed=1)
-    K = 40
+    opts = {"min_local_share": 0, "cut_sample": 0} if exact else {"min_local_share": 1e-2, "cut_sample": 16}
+    K = 32
     tot = []
     per_slice = []
     for s in range(K):
-        est = sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s))
+        est = sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s, **opts))
         tot.append(est.sum())
         per_slice.append(np.bincount(sc.sid, weights=est.sum(1), minlength=sc.r))
     tot = np.array(tot)
@@ -269,10 +271,12 @@ def test_refinement_beats_global_clusters_at_equal_count(scene):
     assert np.mean(ref) < 0.85 * np.mean(glob)
 
 
-def test_split_clusters_global(scene):
+@pytest.mark.parametrize("proj_dim", [48, None])
+def test_split_clusters_global(scene, proj_dim):
+    # proj_dim=None: cost on all 3r coordinates (the kernels' large-dimension code path)
     X = scene.Rn.astype(np.float64).transpose(1, 0, 2).reshape(scene.n, -1)
     a0, c0 = CL.initial_clusters(scene.R, 20, seed=2)
-    a1, c1 = CL.split_clusters_global(scene.R, a0, 60, seed=3)
+    a1, c1 = CL.split_clusters_global(scene.R, a0, 60, seed=3, proj_dim=proj_dim)
     a0n, a1n = a0.numpy(), a1.numpy()
     assert c1 == 60 + (c0 - len(np.unique(a0n[scene.gnorm > 0])))  # + the zero-norm cluster if any
     assert sorted(np.unique(a1n)) == list(range(c1))
@@ -280,6 +284,17 @@ def test_split_clusters_global(scene):
     for k in range(c1):
         assert len(np.unique(a0n[a1n == k])) == 1  # only splits
     assert cluster_cost(X, a1n) < 0.7 * cluster_cost(X, a0n)
+
+
+def test_refine_with_many_neighbours(scene):
+    # 20 neighbours: 63 coordinates per local column, the kernels' large-dimension code path
+    nb = SL.neighbors(scene.sl.centers, 20)
+    assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
+    res = CL.refine_clusters(scene.R, nb, assign, 70, seed=4, num_reps=2, return_assignment=True)
+    assert (res.num_clusters == 70).all()
+    check_weights(scene, res, res.assignment)
+    fast = CL.refine_clusters(scene.R, scene.nb, assign, 70, seed=4)
+    assert scene.relerr(scene.reconstruct(res)) < 3 * scene.relerr(scene.reconstruct(fast)) + 0.05
 
 
 def test_select_representatives_global_weights(scene):
@@ -291,15 +306,15 @@ def test_select_representatives_global_weights(scene):
 
 def test_min_local_share_and_cut_sample_keep_invariants(scene):
     assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
-    exact = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4)
+    exact = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=0, cut_sample=0)
     res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=1e-2, cut_sample=16,
                              return_assignment=True)
     assert res.stats["splittable_entries"] < exact.stats["splittable_entries"]
     # few columns stay splittable per slice here, so some slices run out of cost before the budget
     assert (res.num_clusters <= 80).all() and np.mean(res.num_clusters == 80) > 0.8
     check_weights(scene, res, res.assignment)
-    e_exact = np.mean([scene.relerr(scene.reconstruct(
-        CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=s))) for s in range(4)])
+    e_exact = np.mean([scene.relerr(scene.reconstruct(CL.refine_clusters(
+        scene.R, scene.nb, assign, 80, seed=s, min_local_share=0, cut_sample=0))) for s in range(4)])
     e_fast = np.mean([scene.relerr(scene.reconstruct(
         CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=s, min_local_share=1e-2, cut_sample=16)))
         for s in range(4)])
@@ -318,3 +333,22 @@ def test_refine_errors(scene):
         CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, num_reps=0)
     with pytest.raises(LightsliceError):
         CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, min_local_share=1.5)
+
+
+def test_degenerate_inputs():
+    # all-zero matrix: one cluster, no representative anywhere
+    R0 = mi.TensorXf(np.zeros((4, 20, 3), np.float32))
+    a, c = CL.initial_clusters(R0, 5, seed=1)
+    nb = np.array([[1], [0], [3], [2]])
+    res = CL.refine_clusters(R0, nb, a, 10, seed=1)
+    assert c == 1 and (res.num_clusters == 0).all() and res.rep_weight.numpy().sum() == 0
+    # a single column, a single slice
+    Rn = np.zeros((3, 1, 3), np.float32)
+    Rn[0, 0] = 1
+    a, c = CL.initial_clusters(mi.TensorXf(Rn), 5, seed=1)
+    res = CL.refine_clusters(mi.TensorXf(Rn), np.array([[1], [2], [0]]), a, 4, seed=1)
+    np.testing.assert_array_equal(res.rep_weight.numpy(), 1.0)
+    R1 = mi.TensorXf(np.random.default_rng(0).random((1, 30, 3)).astype(np.float32))
+    a, c = CL.initial_clusters(R1, 5, seed=1)
+    res = CL.refine_clusters(R1, np.zeros((1, 0), np.int64), a, 12, seed=1, num_reps=3)
+    assert res.num_clusters[0] == 12
