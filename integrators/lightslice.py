@@ -49,10 +49,13 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
      * - columns
        - |int|
-       - Cluster budget per slice (representative columns per slice). (Default: 300)
+       - Cluster budget per slice (representative columns per slice), the paper's 400. (Default: 400)
      * - max_slice_size
        - |int|
-       - Largest number of gather points in one slice. (Default: 1024)
+       - Largest number of gather points in one slice; 0 = automatic, max(64, m / 512) for m gather
+         points, i.e. about 500-1000 slices (the authors stop at m / 300; measured on
+         ``sponza/sunsky`` at 128x72, 2 spp, 20k VPLs: 64 -> 2.2 %, 96 -> 3.1 %, 128 -> 4.3 % average
+         relative error at 400 columns). (Default: 0)
      * - neighbors
        - |int|
        - Neighbouring slices whose rows join L_i. (Default: 8)
@@ -65,8 +68,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
 
     def __init__(self, props: mi.Properties) -> None:
         name = self.plugin_name
-        self.columns = read_prop(props, name, "columns", 300, int, 1, 1_000_000)
-        self.max_slice_size = read_prop(props, name, "max_slice_size", 1024, int, 1, 1 << 30)
+        self.columns = read_prop(props, name, "columns", 400, int, 1, 1_000_000)
+        # 0 = automatic; a negative size is an error.
+        self.max_slice_size = read_prop(props, name, "max_slice_size", 0, int, 0, 1 << 30)
         self.neighbors = read_prop(props, name, "neighbors", 8, int, 0, 1024)
         self.initial_fraction = read_prop(props, name, "initial_fraction", 0.3, float, 0.0, 1.0,
                                           min_inclusive=False)
@@ -84,13 +88,22 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         gp = A.gp
         times: dict[str, float] = {}
+        if self.columns >= A.n:
+            # A budget of every column: each VPL is its own cluster with weight 1 in every slice,
+            # i.e. the exact row sums; no slicing or clustering can do better.
+            t0 = time.perf_counter()
+            estimate = A.row_sums(stage="reconstruction")
+            times["reconstruction"] = time.perf_counter() - t0
+            stats.update(slices=0, rows=0, columns=self.columns, exact=True, times=times)
+            return estimate
 
         # 1. Matrix slicing.
         t0 = time.perf_counter()
         extent = A.scene.bbox().extents()
         scale = float(dr.mean(extent)) / 8.0 if A.scene.bbox().valid() else 1.0
         x6 = embed_6d(gp.si.p, gp.si.sh_frame.n, gp.valid, scale)
-        slices = build_slices(x6, gp.valid, self.max_slice_size)
+        max_size = self.max_slice_size or max(64, -(-gp.m // 512))
+        slices = build_slices(x6, gp.valid, max_size)
         r = slices.count
         times["slicing"] = time.perf_counter() - t0
 
@@ -138,7 +151,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         stats.update(
             slices=r, rows=r, columns=self.columns, global_clusters=int(n_global),
             avg_clusters_per_slice=float(np.mean(clusters.num_clusters)) if r else 0.0,
-            max_slice_size=self.max_slice_size, neighbors=k, initial_fraction=self.initial_fraction,
+            max_slice_size=max_size, neighbors=k, initial_fraction=self.initial_fraction,
             shadow_rays=int(r) * A.n + recon_rays, slice_sampling_rays=int(r) * A.n,
             reconstruction_rays=recon_rays, clustering=clusters.stats, times=times,
         )

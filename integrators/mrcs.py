@@ -75,6 +75,13 @@ class MRCSIntegrator(ManyLightsIntegrator):
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         gp = A.gp
         times: dict[str, float] = {}
+        if self.columns >= A.n:
+            # Every column its own cluster (weight 1): MRCS renders all columns, the exact row sums.
+            t0 = time.perf_counter()
+            estimate = A.row_sums(stage="columns")
+            times["columns"] = time.perf_counter() - t0
+            stats.update(rows=0, columns=self.columns, exact=True, times=times)
+            return estimate
 
         t0 = time.perf_counter()
         rows = stratified_rows(gp.grid, gp.spp, min(self.rows, gp.m), seed)

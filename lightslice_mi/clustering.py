@@ -171,8 +171,6 @@ _REORDER_FRACTION = 2.0
 #: Bin sums of cut-search samples up to this many columns are added on the host (bigger ones, e.g.
 #: ``cut_sample=0``, are sorted and summed on the device).
 _HOST_SAMPLE_MAX = 1 << 17
-#: uint64 words (2 floats each) summed per loop in the chunked range sums.
-_SUM_WORDS = 7
 #: Entries per lane of the chunked segment reductions.
 _CHUNK = 32
 #: Set to True to synchronise and time every phase of a split step (stats "prof_*"); slows things down.
@@ -266,6 +264,21 @@ def _column_norms_dot(R: mi.TensorXf, S: mi.Float | None):
     return w, dot
 
 
+def _row_sums(R: mi.TensorXf, chunk: int = 1024) -> mi.Float:
+    """sum_p R_p as a 3r vector (index j*3 + c): each lane sums a chunk of one (row, channel) in
+    float64, the chunks are added on the host in order. Deterministic, unlike atomic scatter-adds."""
+    r, n = _shape_rn(R)
+    nch = -(-n // chunk)
+    lane = dr.arange(mi.UInt32, r * 3 * nch)
+    jc = lane // nch
+    k0 = (lane - jc * nch) * chunk
+    k1 = dr.minimum(k0 + chunk, n)
+    base = (jc // 3) * (n * 3) + jc % 3
+    _, acc = dr.while_loop((k0, dr.zeros(mi.Float64, r * 3 * nch)), lambda k, a: k < k1,
+                           lambda k, a: (k + 1, a + mi.Float64(dr.gather(mi.Float, R.array, base + k * 3))))
+    return _f32(_np(acc).astype(np.float64).reshape(r * 3, nch).sum(1))
+
+
 def _count_sketch(R: mi.TensorXf, w: mi.Float, proj_dim: int,
                   rng: np.random.Generator) -> tuple[mi.Float, int]:
     """Random projection of the normalised columns R̄_p to D dims, stored dim-major (D*n,).
@@ -340,7 +353,7 @@ def initial_clusters(R: mi.TensorXf, num_clusters: int, seed: int, proj_dim: int
     if int(proj_dim) < 1:
         raise LightsliceError(f"initial_clusters: proj_dim must be >= 1, got {proj_dim!r}")
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x1C])
-    rowsum = dr.sum(R, axis=1).array  # sum_q R_q, a 3r vector
+    rowsum = _row_sums(R)  # sum_q R_q, a 3r vector
     w, dot = _column_norms_dot(R, rowsum)
     w_np = _np(w).astype(np.float64)
     stats = {"t_norms": time.perf_counter() - t0}
@@ -494,7 +507,7 @@ def _splittable(w_iq: mi.Float, B: int, n: int, min_share: float) -> mi.Bool:
     hist = dr.zeros(mi.UInt32, B * 256)
     # integer atomics: order-independent; "Direct" measured fastest for this histogram
     dr.scatter_reduce(dr.ReduceOp.Add, hist, mi.UInt32(1), i_l * 256 + ex, flag, mode=dr.ReduceMode.Direct)
-    tot = _np(dr.block_sum(mi.Float64(w_iq), n)).astype(np.float64)
+    tot = _np(dr.block_sum(mi.Float64(w_iq), n, mode="evaluated")).astype(np.float64)  # no float atomics
     upper = _np(hist).astype(np.float64).reshape(B, 256) * np.exp2(np.arange(256) - 126.0)[None, :]
     e_cut = (np.cumsum(upper, axis=1) <= min_share * tot[:, None]).sum(1)  # exclude exponents < e_cut
     flag = flag & (ex >= dr.gather(mi.UInt32, _u32(e_cut), i_l))
@@ -593,26 +606,14 @@ def _range_sums(cP: _Packed, dim: int, idx: mi.UInt32 | None, starts: np.ndarray
         return pos if idx is None else dr.gather(mi.UInt32, idx, pos)
 
     if cP.split:
-        # a few words per loop: many float64 loop variables spill registers and run several times
-        # slower than the same work in two or three loops; results land in one array (one transfer)
-        csum_dr = dr.empty(mi.Float64, C * nd)
-        lane_c = dr.arange(mi.UInt32, C)
-        for m0 in range(0, cP.npk, _SUM_WORDS):
-            ms = list(range(m0, min(cP.npk, m0 + _SUM_WORDS)))
-            ds = [d for m in ms for d in (2 * m, 2 * m + 1) if d < nd]
+        def body(k, *acc):
+            vals = cP.floats(entry(cst + k))
+            return (k + 1, *[acc[d] + mi.Float64(vals[d]) for d in range(nd)])
 
-            def body(k, *acc, ms=ms, ds=ds):
-                e = entry(cst + k)
-                vals = []
-                for m in ms:
-                    vals.extend(_unpack(cP.word(e, m)))
-                return (k + 1, *[acc[j] + mi.Float64(vals[j]) for j in range(len(ds))])
-
-            res = dr.while_loop((dr.zeros(mi.UInt32, C), *[dr.zeros(mi.Float64, C) for _ in ds]),
-                                lambda k, *a: k < clen, body)
-            for j, d in enumerate(ds):
-                dr.scatter(csum_dr, res[1 + j], lane_c * nd + d)
-        csum = _np(csum_dr).astype(np.float64).reshape(C, nd)
+        res = dr.while_loop((dr.zeros(mi.UInt32, C), *[dr.zeros(mi.Float64, C) for _ in range(nd)]),
+                            lambda k, *a: k < clen, body)
+        dr.eval(res[1:])
+        csum = np.stack([_np(a) for a in res[1:]], axis=1).astype(np.float64)
     else:
         lane = dr.arange(mi.UInt32, C * nd)
         ci = lane // nd

@@ -15,8 +15,19 @@ def test_all_columns_reproduce_reference(cbox_path):
     common = {"num_vpls": 600, "max_depth": 3}
     img, integ = render(scene, {"type": "lightslice", "columns": 1000, "max_slice_size": 16, **common}, seed=2)
     ref, _ = render(scene, {"type": "vpl", **common}, seed=2)
-    assert integ.last_stats["slices"] > 10
+    assert integ.last_stats.get("exact")
     np.testing.assert_allclose(img, ref, rtol=2e-4, atol=1e-6)
+
+
+def test_near_full_budget_is_close_to_reference(cbox_path):
+    # One column short of n: the full pipeline runs (slicing, R, clustering, refinement) and must be
+    # within a fraction of a percent of the reference.
+    scene = load(cbox_path, 24, 24, 2, max_depth=3)
+    common = {"num_vpls": 600, "max_depth": 3}
+    img, integ = render(scene, {"type": "lightslice", "columns": 599, "max_slice_size": 16, **common}, seed=2)
+    ref, _ = render(scene, {"type": "vpl", **common}, seed=2)
+    assert integ.last_stats["slices"] > 10 and not integ.last_stats.get("exact")
+    assert metrics.avg_relative_error(img, ref) < 0.01
 
 
 @pytest.mark.parametrize("scene_name", ["cbox/cbox.xml", "sponza/sunsky.xml", "sponza/envmap.xml"])
@@ -50,7 +61,7 @@ def test_stats_and_pictures(cbox_path):
     assert rpic.ndim == 3 and rpic.shape[0] == st["slices"] and rpic.max() > 0
 
 
-@pytest.mark.parametrize("prop, value", [("columns", 0), ("max_slice_size", 0), ("neighbors", -1),
+@pytest.mark.parametrize("prop, value", [("columns", 0), ("max_slice_size", -1), ("neighbors", -1),
                                          ("initial_fraction", 0.0), ("initial_fraction", 1.5)])
 def test_bad_properties(prop, value):
     from lightslice_mi import LightsliceError
