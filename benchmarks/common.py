@@ -61,7 +61,8 @@ def write_results(name: str, data: dict[str, Any], markdown: str) -> tuple[Path,
     js = RESULTS / f"{name}.json"
     js.write_text(json.dumps(data, indent=2, default=str))
     header = (f"Command: `{command}`  \n"
-              f"Machine: {info['cpu']}, {info['cores']} cores, {info['memory_gib']} GiB; mitsuba {info['mitsuba']}, "
+              f"Machine: {info['cpu']}, {info['cores']} cores, {info['memory_gib']} GiB; "
+              f"mitsuba {info['mitsuba']}, "
               f"drjit {info['drjit']}, {info['variant']}; commit {info['commit']}; {info['date']}\n\n")
     md = RESULTS / f"{name}.md"
     md.write_text(header + markdown)

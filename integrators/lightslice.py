@@ -8,9 +8,9 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
 
 from lightslice_mi.clustering import PerSliceClusters, initial_clusters, refine_clusters
-from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
 from lightslice_mi.kernel import TransportMatrix
 from lightslice_mi.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.slicing import (

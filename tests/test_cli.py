@@ -47,7 +47,8 @@ def test_render_writes_exr_png_json(tmp_path):
 
 def test_render_with_mitsuba_integrator(tmp_path):
     out = tmp_path / "p.exr"
-    proc = run_cli("render", str(CBOX), "--integrator", "path", "--spp", "4", "-r", "16x16", "-o", str(out), "-q")
+    proc = run_cli("render", str(CBOX), "--integrator", "path", "--spp", "4", "-r", "16x16", "-o", str(out),
+                   "-q")
     assert proc.returncode == 0, proc.stderr
     assert read_exr(out).mean() > 0.01
 

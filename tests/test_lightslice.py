@@ -13,7 +13,8 @@ def test_all_columns_reproduce_reference(cbox_path):
     # columns >= n: every VPL is its own cluster in every slice, with weight 1 -> exact row sums.
     scene = load(cbox_path, 24, 24, 2, max_depth=3)
     common = {"num_vpls": 600, "max_depth": 3}
-    img, integ = render(scene, {"type": "lightslice", "columns": 1000, "max_slice_size": 16, **common}, seed=2)
+    props = {"type": "lightslice", "columns": 1000, "max_slice_size": 16, **common}
+    img, integ = render(scene, props, seed=2)
     ref, _ = render(scene, {"type": "vpl", **common}, seed=2)
     assert integ.last_stats.get("exact")
     np.testing.assert_allclose(img, ref, rtol=2e-4, atol=1e-6)
@@ -24,7 +25,8 @@ def test_near_full_budget_is_close_to_reference(cbox_path):
     # within a fraction of a percent of the reference.
     scene = load(cbox_path, 24, 24, 2, max_depth=3)
     common = {"num_vpls": 600, "max_depth": 3}
-    img, integ = render(scene, {"type": "lightslice", "columns": 599, "max_slice_size": 16, **common}, seed=2)
+    props = {"type": "lightslice", "columns": 599, "max_slice_size": 16, **common}
+    img, integ = render(scene, props, seed=2)
     ref, _ = render(scene, {"type": "vpl", **common}, seed=2)
     assert integ.last_stats["slices"] > 10 and not integ.last_stats.get("exact")
     assert metrics.avg_relative_error(img, ref) < 0.01
