@@ -146,6 +146,7 @@ class Render:
     params: dict[str, Any]
     role: str
     seconds: float | None = None
+    cpu_seconds: float | None = None  # process CPU time: ~2 x seconds on an idle 2-core machine
     stats: dict[str, Any] = field(default_factory=dict)
     image: np.ndarray | None = None
     failed: str | None = None
@@ -229,13 +230,15 @@ class Runner:
                 rec.image = np.array(z["image"])
                 meta = json.loads(str(z["meta"]))
             rec.seconds, rec.stats, rec.cached = meta["seconds"], meta["stats"], True
+            rec.cpu_seconds = meta.get("cpu_seconds")
         else:
             try:
                 integ = mi.load_dict({"type": method, **props})
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 img = integ.render(scene, seed=0, spp=spp)
                 rec.image = np.array(img)[..., :3].astype(np.float32)
                 rec.seconds = time.perf_counter() - t0
+                rec.cpu_seconds = time.process_time() - c0
                 rec.stats = _jsonable(getattr(integ, "last_stats", {}) or {})
                 if keep is not None:
                     keep(integ)
@@ -247,7 +250,8 @@ class Runner:
             if rec.ok and not warmup:
                 cache.parent.mkdir(parents=True, exist_ok=True)
                 np.savez_compressed(cache, image=rec.image,
-                                    meta=json.dumps({"seconds": rec.seconds, "stats": rec.stats}))
+                                    meta=json.dumps({"seconds": rec.seconds, "cpu_seconds": rec.cpu_seconds,
+                                                     "stats": rec.stats}))
         if rec.ok:
             if ref is not None:
                 rec.rel_error = metrics.avg_relative_error(rec.image, ref)
@@ -266,6 +270,8 @@ class Runner:
             line = f"FAILED {rec.failed}"
         else:
             line = f"{rec.seconds:8.2f} s"
+            if rec.cpu_seconds is not None:
+                line += f" (cpu {rec.cpu_seconds:7.1f} s)"
             if rec.rel_error is not None:
                 line += f"  err {100 * rec.rel_error:7.3f} %"
             if rec.rel_error_path is not None:
@@ -554,7 +560,8 @@ class SceneBench:
             times = st.get("times", {}) or {}
             row.update(setting=r.setting(), rays_per_pixel=st.get("rays_per_pixel"), slices=st.get("slices"),
                        rows=st.get("rows"), columns=st.get("columns"), max_cut=st.get("max_cut"),
-                       avg_cut=st.get("avg_cut_size"), seconds=r.seconds, rel_error=r.rel_error,
+                       avg_cut=st.get("avg_cut_size"), seconds=r.seconds, cpu_seconds=r.cpu_seconds,
+                       rel_error=r.rel_error,
                        l2_error=r.l2_error, rel_error_path=r.rel_error_path, l2_error_path=r.l2_error_path,
                        ciede2000=r.ciede2000, failed=r.failed)
             if r.method == "path":
@@ -830,12 +837,14 @@ ROW_COLS = [("method", "method"), ("setting", "setting"), ("rays_per_pixel", "ra
             ("avg_cut", "avg cut"), ("spp", "spp"),
             ("t_slice_sampling", "slice sampling (s)"), ("t_initial_clustering", "init. clustering (s)"),
             ("t_refinement", "refinement (s)"), ("t_reconstruction", "reconstruction (s)"),
-            ("other_stages", "other stages (s)"), ("seconds", "total (s)"), ("rel_error", "rel. error"),
+            ("other_stages", "other stages (s)"), ("seconds", "total (s)"), ("cpu_seconds", "cpu (s)"),
+            ("rel_error", "rel. error"),
             ("l2_error", "L2"), ("rel_error_path", "rel. error vs path"), ("l2_error_path", "L2 vs path"),
             ("ciede2000", "CIEDE2000"), ("speedup", "LightSlice speedup"),
             ("time_ratio", "time / LightSlice")]
 
 SWEEP_COLS = [("method", "method"), ("role", "role"), ("setting", "setting"), ("seconds", "time (s)"),
+              ("cpu_seconds", "cpu (s)"),
               ("rays_per_pixel", "rays/pixel"), ("rel_error", "rel. error"), ("l2_error", "L2"),
               ("rel_error_path", "rel. error vs path"), ("failed", "failed")]
 
@@ -897,7 +906,7 @@ def table2_markdown(s: Settings, results: dict[str, dict[str, Any]], extra: dict
         for m, pts in r["sweeps"].items():
             for p in pts:
                 sweep_rows.append({"method": m, "role": p["role"], "setting": p["setting"],
-                                   "seconds": p["seconds"],
+                                   "seconds": p["seconds"], "cpu_seconds": p["cpu_seconds"],
                                    "rays_per_pixel": (p["stats"] or {}).get("rays_per_pixel"),
                                    "rel_error": p["rel_error"], "l2_error": p["l2_error"],
                                    "rel_error_path": p["rel_error_path"], "failed": p["failed"] or ""})
