@@ -191,6 +191,19 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
+def code_version() -> str:
+    """Hash of the renderer's sources: ``--resume`` reuses a cached render only from identical code."""
+    root = Path(lightslice_mi.__file__).resolve().parent
+    h = hashlib.sha1()
+    files = list(root.glob("*.py")) + list((root / "integrators").glob("*.py"))
+    if (root.parent / "integrators").is_dir():  # editable checkout: plugins live next to the package
+        files += list((root.parent / "integrators").glob("*.py"))
+    for path in sorted(files):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def scene_key(rel: str) -> str:
     """File-name key of a scene: ``sponza/sunsky.xml`` -> ``sponza-sunsky``, ``staircase2/scene.xml`` ->
     ``staircase2``."""
@@ -209,9 +222,10 @@ class Runner:
         self.count = 0
         self.planned = 0
         self.t_start = time.perf_counter()
+        self.code = code_version()
 
     def _cache_path(self, key: str, method: str, props: dict, spp: int, res: tuple[int, int]) -> Path:
-        ident = json.dumps([key, method, sorted(props.items()), spp, list(res)], default=str)
+        ident = json.dumps([key, method, sorted(props.items()), spp, list(res), self.code], default=str)
         return self.out / "cache" / key / f"{method}_{hashlib.sha1(ident.encode()).hexdigest()[:16]}.npz"
 
     def render(self, scene: mi.Scene, key: str, method: str, props: dict[str, Any], role: str,
