@@ -52,7 +52,7 @@ def _save(fig: plt.Figure, path: Path) -> Path:
 
 
 def _image_grid(n: int, width: float = 3.4, aspect: float = 9 / 16) -> tuple[plt.Figure, list]:
-    cols = min(n, 3)
+    cols = 2 if n == 4 else min(n, 3)
     rows = int(math.ceil(n / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(width * cols, width * aspect * rows + 0.55 * rows),
                              squeeze=False)

@@ -20,6 +20,11 @@ gather points (rows of A) and VPLs (columns of A):
 6. the share of LightSlice's time spent tracing rays: its shadow rays / raw ``scene.ray_test``
    throughput on the same gather points and VPLs / its total time.
 
+Settings: full = 320x180 pixels, 2 spp (gather points per pixel; 4 was planned, see the note in
+:func:`full_settings`), 100k VPLs, max_depth 8, four scenes, about 1.5-2 h on an idle 2-core machine
+(``--spp 1``: about 1 h); ``--quick`` = 48x27, 1 spp, 3k VPLs, two scenes, two sweep points per
+baseline, well under a minute with warm kernel caches (a few minutes cold, as in CI).
+
 Outputs in ``--out`` (default ``benchmarks/results/``, ``benchmarks/results/quick`` with ``--quick``):
 ``table2.md`` / ``table2.json``, ``fig1.png``, ``fig3_<scene>.png``, ``fig4_<scene>.png``,
 ``fig5_<scene>.png``, ``scaling.md`` / ``scaling.json`` / ``scaling.png``, the key images as EXR under
@@ -47,7 +52,8 @@ import numpy as np
 
 import lightslice_mi  # noqa: F401  (libLLVM, variant, plugin registration)
 from benchmarks import figures
-from benchmarks.common import RESULTS, machine, md_table, shared_scenes
+from benchmarks.common import RESULTS, machine, shared_scenes
+from benchmarks.common import md_table as _md_table
 from lightslice_mi import metrics
 from lightslice_mi.imageio import write_exr, write_png
 from lightslice_mi.kernel import TransportMatrix
@@ -89,11 +95,9 @@ class Settings:
     num_vpls: int
     max_depth: int
     scenes: list[str]
-    ls_columns: list[int]  # LightSlice budgets for Fig. 4 (its default 300 is always rendered)
-    mrcs_rows: list[int]
-    mrcs_columns: list[int]
-    lc_errors: list[float]
-    lc_max_cut: list[int]
+    ls_columns: list[int]  # LightSlice budgets for Fig. 4 (besides its default, always rendered)
+    mrcs_sweep: list[tuple[int, int]]  # (rows, columns)
+    lc_sweep: list[tuple[float, int]]  # (error, max_cut)
     converged_spp: int
     equal_time_tries: int = 3
     refine_steps: int = 2  # bisection renders per baseline for equal quality
@@ -113,10 +117,16 @@ class Settings:
 def full_settings() -> Settings:
     return Settings(
         mode="full", resolution=(320, 180), spp=2, num_vpls=100_000, max_depth=8, scenes=list(SCENES),
-        ls_columns=[100, 300, 1000],
-        mrcs_rows=[300, 600], mrcs_columns=[300, 1000, 3000],
-        lc_errors=[0.01, 0.002], lc_max_cut=[300, 1000, 3000],
+        ls_columns=[100, 1000],
+        mrcs_sweep=[(r, c) for r in (300, 600) for c in (300, 1000, 3000)],
+        # error 0.002 at max_cut 300 is the same cut as 0.01 (the cap binds): not rendered twice.
+        lc_sweep=[(0.01, 300), (0.01, 1000), (0.01, 3000), (0.002, 1000), (0.002, 3000)],
         converged_spp=256, extend_steps=1, max_render_factor=10.0,
+        notes=["2 spp instead of the planned 4: the brute-force vpl reference (m x n = 115200 x 100000 "
+               "shadow rays at 2 spp) measured 17-38 M rays/s on an idle 2-core machine, i.e. 5-11 min "
+               "per scene at 2 spp and 10-23 min at 4 spp; with the sweeps the run would take far more "
+               "than an hour at 4 spp (estimated 1.5-2 h at 2 spp; `--spp 1` for about 1 h, `--spp 4` "
+               "for the planned setting)."],
         scaling_vpls=[10_000, 30_000, 100_000, 300_000], scaling_vpls_resolution=(160, 90),
         scaling_vpls_spp=1,
         scaling_resolutions=[(80, 45), (160, 90), (320, 180)],
@@ -127,8 +137,8 @@ def quick_settings() -> Settings:
     return Settings(
         mode="quick", resolution=(48, 27), spp=1, num_vpls=3000, max_depth=8,
         scenes=["sponza/sunsky.xml", "staircase2/scene.xml"],
-        ls_columns=[100, 300], mrcs_rows=[300], mrcs_columns=[100, 300],
-        lc_errors=[0.01], lc_max_cut=[100, 300], converged_spp=64,
+        ls_columns=[100], mrcs_sweep=[(300, 100), (300, 300)], lc_sweep=[(0.01, 100), (0.01, 300)],
+        converged_spp=64,
         equal_time_tries=1, refine_steps=1, extend_steps=1,
         scaling_vpls=[1000, 3000], scaling_vpls_resolution=(32, 18), scaling_vpls_spp=1,
         scaling_resolutions=[(16, 9), (48, 27)], fig1_crop=8, fig1_vpls=1000, fig1_max_slice_size=16,
@@ -154,6 +164,8 @@ class Render:
     l2_error: float | None = None
     rel_error_path: float | None = None
     l2_error_path: float | None = None
+    block_error_path: float | None = None  # avg. relative error of BLOCK x BLOCK pixel means vs path
+    ratio_path: float | None = None  # mean radiance / the converged path's (1 = no energy bias)
     ciede2000: float | None = None
     cached: bool = False
 
@@ -162,10 +174,10 @@ class Render:
         return self.failed is None and self.seconds is not None
 
     def setting(self) -> str:
+        if self.method == "lightslice" and "columns" not in self.params:
+            return f"columns={(self.stats or {}).get('columns', '?')} (default)"
         keys = {"lightslice": ["columns"], "mrcs": ["rows", "columns"], "lightcuts": ["error", "max_cut"],
                 "path": ["spp"], "vpl": []}.get(self.method, sorted(self.params))
-        if self.method == "lightslice" and "columns" not in self.params:
-            return "columns=300 (default)"
         return " ".join(f"{k}={self.params[k]}" for k in keys if k in self.params) or "-"
 
     def summary(self) -> dict[str, Any]:
@@ -210,6 +222,28 @@ def scene_key(rel: str) -> str:
     p = Path(rel)
     parts = [p.parent.name] if p.stem == "scene" else [p.parent.name, p.stem]
     return "-".join(x for x in parts if x)
+
+
+#: Block size of :func:`block_means`: averaging BLOCK x BLOCK pixels removes most of the converged path
+#: image's remaining noise and the pixel anti-aliasing difference (a few gather points per pixel
+#: against hundreds of path samples), leaving the low-frequency bias of the VPL method itself.
+BLOCK = 8
+
+
+def block_means(img: np.ndarray, k: int = BLOCK) -> np.ndarray:
+    """Mean of every k x k pixel block (the image cropped to a multiple of k)."""
+    h, w = img.shape[0] // k * k, img.shape[1] // k * k
+    if h == 0 or w == 0:
+        return img
+    return img[:h, :w].reshape(h // k, k, w // k, k, -1).mean(axis=(1, 3))
+
+
+def path_errors(rec: Render, conv: np.ndarray) -> None:
+    """Errors of ``rec`` against the converged path image: per pixel, per block, mean radiance."""
+    rec.rel_error_path = metrics.avg_relative_error(rec.image, conv)
+    rec.l2_error_path = metrics.l2_error(rec.image, conv)
+    rec.block_error_path = metrics.avg_relative_error(block_means(rec.image), block_means(conv))
+    rec.ratio_path = metrics.mean_radiance_ratio(rec.image, conv)
 
 
 class Runner:
@@ -271,8 +305,7 @@ class Runner:
                 rec.rel_error = metrics.avg_relative_error(rec.image, ref)
                 rec.l2_error = metrics.l2_error(rec.image, ref)
             if conv is not None:
-                rec.rel_error_path = metrics.avg_relative_error(rec.image, conv)
-                rec.l2_error_path = metrics.l2_error(rec.image, conv)
+                path_errors(rec, conv)
         self.report(key, rec, warmup)
         return rec
 
@@ -390,8 +423,8 @@ class SceneBench:
         self.special["path_converged"] = conv
         if conv.ok:
             self.conv = conv.image
-            ref.rel_error_path = metrics.avg_relative_error(ref.image, conv.image)
-            ref.l2_error_path = metrics.l2_error(ref.image, conv.image)
+            path_errors(ref, conv.image)
+            path_errors(conv, conv.image)
         ref.rel_error, ref.l2_error = 0.0, 0.0
 
         # LightSlice: warm-up, default, Fig. 4 budgets.
@@ -400,24 +433,24 @@ class SceneBench:
         ls = self.go("lightslice", {}, "lightslice", keep=self._keep_lightslice)
         self.special["lightslice"] = ls
         self.sweeps["lightslice"].append(ls)
+        default_columns = (ls.stats or {}).get("columns")
         for c in s.ls_columns:
-            if c != 300:
+            if c != default_columns:
                 self.sweeps["lightslice"].append(self.go("lightslice", {"columns": c}, "sweep"))
         t_ls = ls.seconds if ls.ok else None
         target = ls.rel_error if ls.ok else None
 
         # Baseline sweeps (each after a warm-up at its cheapest setting).
         for method, (dim, bud) in BASELINES.items():
-            dims = s.mrcs_rows if method == "mrcs" else s.lc_errors
-            buds = s.mrcs_columns if method == "mrcs" else s.lc_max_cut
-            warm = self.go(method, {dim: dims[0], bud: min(buds)}, "warm-up", warmup=True)
+            sweep = s.mrcs_sweep if method == "mrcs" else s.lc_sweep
+            d0, b0 = min(sweep, key=lambda x: x[1])
+            warm = self.go(method, {dim: d0, bud: b0}, "warm-up", warmup=True)
             self.warmups[method] = warm.seconds
             if warm.failed and not plugin_available(method):
                 self.equal_quality[method] = {"speedup": None, "lower_bound": None, "missing": warm.failed}
                 continue
-            for d in dims:
-                for b in buds:
-                    self.sweeps[method].append(self.go(method, {dim: d, bud: b}, "sweep"))
+            for d, b in sweep:
+                self.sweeps[method].append(self.go(method, {dim: d, bud: b}, "sweep"))
             if target is not None:
                 self._search_equal_quality(method, target, t_ls)
                 self.equal_quality[method] = equal_quality(self.sweeps[method], target, t_ls)
@@ -502,9 +535,10 @@ class SceneBench:
         dim, bud = BASELINES[method]
         if method == "mrcs":
             eq = self.equal_quality.get(method, {})
-            d = (eq.get("params") or {}).get(dim, self.s.mrcs_rows[-1])
+            d = (eq.get("params") or {}).get(dim, max(r for r, _ in self.s.mrcs_sweep))
         else:
-            d = EQUAL_TIME_LC_ERROR if EQUAL_TIME_LC_ERROR in self.s.lc_errors else self.s.lc_errors[0]
+            errors = [e for e, _ in self.s.lc_sweep]
+            d = EQUAL_TIME_LC_ERROR if EQUAL_TIME_LC_ERROR in errors else errors[0]
         b_min = 10
         for _ in range(self.s.equal_time_tries):
             group = self._group(method, d)
@@ -577,6 +611,7 @@ class SceneBench:
                        avg_cut=st.get("avg_cut_size"), seconds=r.seconds, cpu_seconds=r.cpu_seconds,
                        rel_error=r.rel_error,
                        l2_error=r.l2_error, rel_error_path=r.rel_error_path, l2_error_path=r.l2_error_path,
+                       block_error_path=r.block_error_path, ratio_path=r.ratio_path,
                        ciede2000=r.ciede2000, failed=r.failed)
             if r.method == "path":
                 row["spp"] = r.params.get("spp")
@@ -657,6 +692,16 @@ class SceneBench:
             "sweeps": {m: [p.summary() for p in pts] for m, pts in self.sweeps.items()},
             "special": {k: v.summary() for k, v in self.special.items() if v is not None},
         }
+
+
+def lightslice_defaults() -> str:
+    """The LightSlice integrator's default parameters, read from the plugin (they may change)."""
+    try:
+        integ = mi.load_dict({"type": "lightslice"})
+    except Exception as exc:
+        return f"not available: {exc}"
+    names = ("columns", "max_slice_size", "neighbors", "initial_fraction")
+    return ", ".join(f"{k} {getattr(integ, k)}" for k in names if hasattr(integ, k))
 
 
 def plugin_available(method: str) -> bool:
@@ -822,16 +867,18 @@ def settings_text(s: Settings) -> str:
     lines = [
         f"Settings ({s.mode}): {w}x{h} pixels, {s.spp} spp (gather points per pixel), {s.num_vpls} VPLs "
         f"(half direct, half indirect), max_depth {s.max_depth}, seed 0 for every render (same gather points "
-        "and VPLs for all methods). LightSlice at its defaults (columns 300, max_slice_size 1024, "
-        f"neighbors 8, initial_fraction 0.3); Fig. 4 budgets columns {s.ls_columns}.",
-        f"Sweeps: MRCS rows {s.mrcs_rows} x columns {s.mrcs_columns}; lightcuts error {s.lc_errors} x "
-        f"max_cut {s.lc_max_cut}; equal quality refined by up to {s.refine_steps} bisection render(s) and "
+        f"and VPLs for all methods). LightSlice at its defaults ({lightslice_defaults()}); for Fig. 4 also "
+        f"columns {s.ls_columns}.",
+        f"Sweeps: MRCS (rows, columns) {s.mrcs_sweep}; lightcuts (error, max_cut) {s.lc_sweep}; equal "
+        f"quality refined by up to {s.refine_steps} bisection render(s) and "
         f"extended by up to {s.extend_steps} doubled budget(s) per baseline; equal time within "
         f"{int(TIME_TOLERANCE * 100)} % of LightSlice's time in at most {s.equal_time_tries} tries (MRCS "
         f"columns at the equal-quality rows, lightcuts max_cut at error {EQUAL_TIME_LC_ERROR}, path spp).",
         f"Converged path: Mitsuba `path`, {s.converged_spp} spp, same max_depth ('vs path' columns). Errors: "
         "avg. relative error (mean over pixels of |Y - Y_ref| / max(Y_ref, 1 % of mean Y_ref)) and L2 "
-        "(sqrt of the sum of squared RGB differences) against the vpl reference unless 'vs path'.",
+        "(sqrt of the sum of squared RGB differences) against the vpl reference unless 'vs path'; "
+        f"'{BLOCK}x{BLOCK}-block' compares {BLOCK}x{BLOCK}-pixel means (removes path noise and "
+        "anti-aliasing: the VPL method's own bias remains) and 'mean radiance / path' the total energy.",
         "Timing: wall clock around `integrator.render` (gather points and VPL generation included). One "
         "untimed warm-up render per integrator and scene (LightSlice at its defaults, each baseline at its "
         "cheapest sweep setting, path at 1 spp) keeps Dr.Jit's kernel compilation out of the timings.",
@@ -854,13 +901,21 @@ ROW_COLS = [("method", "method"), ("setting", "setting"), ("rays_per_pixel", "ra
             ("other_stages", "other stages (s)"), ("seconds", "total (s)"), ("cpu_seconds", "cpu (s)"),
             ("rel_error", "rel. error"),
             ("l2_error", "L2"), ("rel_error_path", "rel. error vs path"), ("l2_error_path", "L2 vs path"),
+            ("block_error_path", f"{BLOCK}x{BLOCK}-block rel. error vs path"),
+            ("ratio_path", "mean radiance / path"),
             ("ciede2000", "CIEDE2000"), ("speedup", "LightSlice speedup"),
             ("time_ratio", "time / LightSlice")]
 
 SWEEP_COLS = [("method", "method"), ("role", "role"), ("setting", "setting"), ("seconds", "time (s)"),
               ("cpu_seconds", "cpu (s)"),
               ("rays_per_pixel", "rays/pixel"), ("rel_error", "rel. error"), ("l2_error", "L2"),
-              ("rel_error_path", "rel. error vs path"), ("failed", "failed")]
+              ("rel_error_path", "rel. error vs path"), ("block_error_path", "block error vs path"),
+              ("failed", "failed")]
+
+
+def md_table(rows: list[dict[str, Any]], columns: list[tuple[str, str]]) -> str:
+    """:func:`benchmarks.common.md_table` with empty cells instead of "None"."""
+    return _md_table([{k: ("" if v is None else v) for k, v in row.items()} for row in rows], columns)
 
 
 def _pct(x: float | None) -> str:
@@ -923,7 +978,8 @@ def table2_markdown(s: Settings, results: dict[str, dict[str, Any]], extra: dict
                                    "seconds": p["seconds"], "cpu_seconds": p["cpu_seconds"],
                                    "rays_per_pixel": (p["stats"] or {}).get("rays_per_pixel"),
                                    "rel_error": p["rel_error"], "l2_error": p["l2_error"],
-                                   "rel_error_path": p["rel_error_path"], "failed": p["failed"] or ""})
+                                   "rel_error_path": p["rel_error_path"],
+                                   "block_error_path": p["block_error_path"], "failed": p["failed"] or ""})
         md.append("\n<details><summary>All renders of the sweeps</summary>\n\n")
         md.append(md_table(sweep_rows, SWEEP_COLS))
         md.append("\n</details>\n")
@@ -981,8 +1037,8 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     set_quiet(True)  # one line per render instead of progress bars
     runner = Runner(s, out, args.resume)
-    per_scene = 4 + len(s.ls_columns) + 3 + len(s.mrcs_rows) * len(s.mrcs_columns) \
-        + len(s.lc_errors) * len(s.lc_max_cut) + 2 * (s.refine_steps + s.equal_time_tries) + 2
+    per_scene = 4 + len(s.ls_columns) + 3 + len(s.mrcs_sweep) + len(s.lc_sweep) \
+        + 2 * (s.refine_steps + s.equal_time_tries) + 2
     runner.planned = per_scene * len(s.scenes) + (0 if args.no_scaling else
                                                   3 * len(s.scaling_vpls) + 3 * len(s.scaling_resolutions))
     print(settings_text(s), flush=True)
