@@ -46,11 +46,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import drjit as dr  # noqa: E402
-import mitsuba as mi  # noqa: E402
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
-import lightslice_mi  # noqa: F401  (libLLVM, variant, plugin registration)
+import lightslice_mi  # noqa: F401  (variant, plugin registration; libLLVM: see benchmarks/__init__.py)
 from benchmarks import figures
 from benchmarks.common import RESULTS, machine, shared_scenes
 from benchmarks.common import md_table as _md_table
@@ -112,6 +112,8 @@ class Settings:
     fig1_vpls: int = 5000
     fig1_max_slice_size: int = 32
     notes: list[str] = field(default_factory=list)
+    #: further LightSlice settings for Fig. 4 (e.g. fewer, larger slices), rendered like the budgets
+    ls_extra: list[dict] = field(default_factory=list)
 
 
 def full_settings() -> Settings:
@@ -130,6 +132,9 @@ def full_settings() -> Settings:
         scaling_vpls=[10_000, 30_000, 100_000, 300_000], scaling_vpls_resolution=(160, 90),
         scaling_vpls_spp=1,
         scaling_resolutions=[(80, 45), (160, 90), (320, 180)],
+        # measured on sponza/sunsky at these settings before the run (idle machine): 220 slices of
+        # <= 1024 points with 600 columns matched the default's error (3.80 % vs 3.82 %) in half its time
+        ls_extra=[{"max_slice_size": 1024, "columns": 600}],
     )
 
 
@@ -176,8 +181,9 @@ class Render:
     def setting(self) -> str:
         if self.method == "lightslice" and "columns" not in self.params:
             return f"columns={(self.stats or {}).get('columns', '?')} (default)"
-        keys = {"lightslice": ["columns"], "mrcs": ["rows", "columns"], "lightcuts": ["error", "max_cut"],
-                "path": ["spp"], "vpl": []}.get(self.method, sorted(self.params))
+        keys = {"lightslice": ["max_slice_size", "columns"], "mrcs": ["rows", "columns"],
+                "lightcuts": ["error", "max_cut"], "path": ["spp"], "vpl": []}
+        keys = keys.get(self.method, sorted(self.params))
         return " ".join(f"{k}={self.params[k]}" for k in keys if k in self.params) or "-"
 
     def summary(self) -> dict[str, Any]:
@@ -437,6 +443,8 @@ class SceneBench:
         for c in s.ls_columns:
             if c != default_columns:
                 self.sweeps["lightslice"].append(self.go("lightslice", {"columns": c}, "sweep"))
+        for extra in s.ls_extra:
+            self.sweeps["lightslice"].append(self.go("lightslice", dict(extra), "sweep"))
         t_ls = ls.seconds if ls.ok else None
         target = ls.rel_error if ls.ok else None
 
@@ -868,7 +876,7 @@ def settings_text(s: Settings) -> str:
         f"Settings ({s.mode}): {w}x{h} pixels, {s.spp} spp (gather points per pixel), {s.num_vpls} VPLs "
         f"(half direct, half indirect), max_depth {s.max_depth}, seed 0 for every render (same gather points "
         f"and VPLs for all methods). LightSlice at its defaults ({lightslice_defaults()}); for Fig. 4 also "
-        f"columns {s.ls_columns}.",
+        f"columns {s.ls_columns}" + (f" and {s.ls_extra}" if s.ls_extra else "") + ".",
         f"Sweeps: MRCS (rows, columns) {s.mrcs_sweep}; lightcuts (error, max_cut) {s.lc_sweep}; equal "
         f"quality refined by up to {s.refine_steps} bisection render(s) and "
         f"extended by up to {s.extend_steps} doubled budget(s) per baseline; equal time within "
@@ -1037,7 +1045,7 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     set_quiet(True)  # one line per render instead of progress bars
     runner = Runner(s, out, args.resume)
-    per_scene = 4 + len(s.ls_columns) + 3 + len(s.mrcs_sweep) + len(s.lc_sweep) \
+    per_scene = 4 + len(s.ls_columns) + len(s.ls_extra) + 3 + len(s.mrcs_sweep) + len(s.lc_sweep) \
         + 2 * (s.refine_steps + s.equal_time_tries) + 2
     runner.planned = per_scene * len(s.scenes) + (0 if args.no_scaling else
                                                   3 * len(s.scaling_vpls) + 3 * len(s.scaling_resolutions))
