@@ -168,9 +168,6 @@ def _for_rows(nr: int, state: tuple, body):
 #: Copy the compact columns back into permutation order once the split steps have visited this many
 #: times the number of compact columns since the last copy (the copy costs about one such visit).
 _REORDER_FRACTION = 2.0
-#: Bin sums of cut-search samples up to this many columns are added on the host (bigger ones, e.g.
-#: ``cut_sample=0``, are sorted and summed on the device).
-_HOST_SAMPLE_MAX = 1 << 17
 #: Entries per lane of the chunked segment reductions.
 _CHUNK = 32
 #: Set to True to synchronise and time every phase of a split step (stats "prof_*"); slows things down.
@@ -634,6 +631,57 @@ def _range_sums(cP: _Packed, dim: int, idx: mi.UInt32 | None, starts: np.ndarray
     return out
 
 
+def _best_cuts(cP: _Packed, dim: int, nbins: int, s_e: mi.UInt32, s_key: mi.UInt32, ss_start: np.ndarray,
+               ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Best cut of every split cluster from its sampled columns, on the device (small dim only).
+
+    The samples are sorted by key = segment * nbins + bin (``s_e``: their compact entries, ``s_key``:
+    their keys), so segment a owns [ss_start[a], ss_start[a] + ns[a]). One lane per segment sums W and
+    S over its samples, then walks them again accumulating the left part and evaluates
+    cost(left) + cost(right) at the end of every non-empty bin (float64, sequential: deterministic).
+    Returns (bcut, ok): the bin of the first minimum over cuts with both sides non-empty (nbins if none).
+    """
+    A = len(ns)
+    st, ln = _u32(ss_start), _u32(ns)
+    end = st + ln
+    nd = dim + 1
+
+    def total(k, *acc):
+        vals = cP.floats(dr.gather(mi.UInt32, s_e, k))
+        return (k + 1, *[acc[d] + mi.Float64(vals[d]) for d in range(nd)])
+
+    res = dr.while_loop((mi.UInt32(st), *[dr.zeros(mi.Float64, A) for _ in range(nd)]),
+                        lambda k, *a: k < end, total)
+    S_tot, W_tot = res[1:1 + dim], res[1 + dim]
+    base = dr.arange(mi.UInt32, A) * nbins
+
+    def walk(k, cnt, best, bcut, *acc):
+        vals = cP.floats(dr.gather(mi.UInt32, s_e, k))
+        acc = [acc[d] + mi.Float64(vals[d]) for d in range(nd)]
+        cnt = cnt + 1
+        key = dr.gather(mi.UInt32, s_key, k)
+        has_next = k + 1 < end
+        nxt = dr.gather(mi.UInt32, s_key, k + 1, has_next)
+        boundary = ~has_next | (nxt != key)
+        wl = acc[dim]
+        wr = W_tot - wl
+        sl2 = mi.Float64(0.0)
+        sr2 = mi.Float64(0.0)
+        for d in range(dim):
+            sl2 = dr.fma(acc[d], acc[d], sl2)
+            r_d = S_tot[d] - acc[d]
+            sr2 = dr.fma(r_d, r_d, sr2)
+        cost = dr.maximum(wl * wl - sl2, 0.0) + dr.maximum(wr * wr - sr2, 0.0)
+        better = boundary & (cnt < ln) & (cost < best)
+        return (k + 1, cnt, dr.select(better, cost, best), dr.select(better, key - base, bcut), *acc)
+
+    res = dr.while_loop((mi.UInt32(st), dr.zeros(mi.UInt32, A), dr.full(mi.Float64, np.inf, A),
+                         dr.full(mi.UInt32, nbins, A), *[dr.zeros(mi.Float64, A) for _ in range(nd)]),
+                        lambda k, *a: k < end, walk)
+    bcut = _np(res[3]).astype(np.int64)
+    return bcut, bcut < nbins
+
+
 class _Batch:
     """Lock-step refinement state of a batch of B slices (Per-Slice Cluster Refinement).
 
@@ -868,16 +916,15 @@ class _Batch:
         jj = mi.UInt32(dr.floor(mi.Float64(j) * mi.Float64(nz_l) / mi.Float64(ns_l)))
         s_tidx_dr = dr.gather(mi.UInt32, _u32(seg_start), sseg) + jj  # T index of each sampled column
         skey = dr.gather(mi.UInt32, binT, s_tidx_dr) + sseg * nbins
-        if self.cP.split and NS <= _HOST_SAMPLE_MAX:
-            # a small sample (<= A x `sample` columns): fetch its coordinates and add them per
-            # (cluster, bin) on the host, in sample order (deterministic)
-            vals = self.cP.floats(dr.gather(mi.UInt32, eT, s_tidx_dr))[:dim + 1]
-            dr.eval(skey, vals)
-            key_np = _np(skey).astype(np.int64)
-            V = np.stack([_np(v) for v in vals], axis=1).astype(np.float64)  # (NS, dim+1)
-            scnt_np = np.bincount(key_np, minlength=A * nbins).reshape(A, nbins)
-            bsum = np.stack([np.bincount(key_np, weights=V[:, d], minlength=A * nbins)
-                             for d in range(dim + 1)], axis=1).reshape(A, nbins, dim + 1)
+        if self.cP.split:
+            # sort the sample by (cluster, bin) and let one lane per cluster find its cut
+            sperm = dr.argsort(skey)
+            s_key = dr.gather(mi.UInt32, skey, sperm)
+            s_e = dr.gather(mi.UInt32, eT, dr.gather(mi.UInt32, s_tidx_dr, sperm))
+            dr.eval(s_key, s_e)
+            _tick(st, "sample", tk)
+            # 4. best cut: minimise cost(left) + cost(right) over bin boundaries, both sides non-empty
+            bcut, ok = _best_cuts(self.cP, dim, nbins, s_e, s_key, ss_start, ns)
         else:
             sperm = dr.argsort(skey)
             scnt = dr.zeros(mi.UInt32, A * nbins)
@@ -887,18 +934,19 @@ class _Batch:
             scnt_np = _np(scnt).astype(np.int64).reshape(A, nbins)
             slot_start = np.concatenate([[0], np.cumsum(scnt_np.reshape(-1))[:-1]])
             bsum = _range_sums(self.cP, dim, s_e, slot_start, scnt_np.reshape(-1)).reshape(A, nbins, dim + 1)
-        _tick(st, "sample", tk)
+            _tick(st, "sample", tk)
 
-        # 4. best cut: minimise cost(left) + cost(right) over bin boundaries with both sides non-empty
-        cum = np.cumsum(bsum, axis=1)
-        ccnt = np.cumsum(scnt_np, axis=1)
-        Wl, Sl = cum[:, :, dim], cum[:, :, :dim]
-        Wr, Sr = Wl[:, -1:] - Wl, Sl[:, -1:, :] - Sl
-        tot = np.maximum(Wl * Wl - (Sl * Sl).sum(-1), 0) + np.maximum(Wr * Wr - (Sr * Sr).sum(-1), 0)
-        valid = (ccnt > 0) & (ccnt < ns[:, None])
-        bcut = np.argmin(np.where(valid, tot, np.inf), axis=1)
-        ok = valid[np.arange(A), bcut]
-        bcut = np.where(ok, bcut, nbins)  # no valid cut: nothing goes left (cluster is then frozen)
+            # 4. best cut: minimise cost(left) + cost(right) over bin boundaries, both sides non-empty
+            cum = np.cumsum(bsum, axis=1)
+            ccnt = np.cumsum(scnt_np, axis=1)
+            Wl, Sl = cum[:, :, dim], cum[:, :, :dim]
+            Wr, Sr = Wl[:, -1:] - Wl, Sl[:, -1:, :] - Sl
+            tot = np.maximum(Wl * Wl - (Sl * Sl).sum(-1), 0) + np.maximum(Wr * Wr - (Sr * Sr).sum(-1), 0)
+            valid = (ccnt > 0) & (ccnt < ns[:, None])
+            bcut = np.argmin(np.where(valid, tot, np.inf), axis=1)
+            ok = valid[np.arange(A), bcut]
+            bcut = np.where(ok, bcut, nbins)  # no valid cut: nothing goes left (cluster is then frozen)
+        _tick(st, "cut", tk)
 
         # 5. stable partition of every range: columns with bin <= cut first  [sync 3: left counts]
         left = binT <= dr.gather(mi.UInt32, _u32(bcut), seg)
@@ -1078,12 +1126,21 @@ class _Batch:
 
         Writes slot (slice*c_max + k)*s + t of ``out_col``/``out_w``; returns the clusters with a
         representative per slice.
+
+        The norms are drawn from as integers, q_j = ceil(||R_j|| 2^61 / sum_p ||R_p||) (0 stays 0), whose
+        prefix sums are exact: a float scan is not associative across its parallel blocks, so an
+        all-zero cluster could get a weight of a few ulps (and a representative) and the cdf could
+        step backwards. The weight sum_C q / q_j is exactly the inverse of the draw probability.
         """
         t2 = time.perf_counter()
         gl, B, n = self.gl, self.B, self.n
         self._finalize_state()
-        Pin = dr.block_prefix_sum(mi.Float64(dr.gather(mi.Float, gl.gnorm_q, self.state_q)), n,
-                                  exclusive=False)
+        # sum_j q_j <= 2^61 + n per slice: no uint64 overflow, and 2^61 / sum ||R|| units keep even a
+        # column holding 1e-12 of the total norm within 1e-6 of its exact share
+        gsum = float(np.asarray(dr.sum(mi.Float64(gl.gnorm_q)).numpy()).reshape(-1)[0]) if n else 0.0
+        scale = (2.0**61) / gsum if gsum > 0 else 0.0
+        qn = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, gl.gnorm_q, self.state_q)) * scale))
+        Pin = dr.block_prefix_sum(qn, n, exclusive=False)
         dr.eval(Pin)
         ncl_max = int(self.ncl.max())
         exists = np.arange(ncl_max)[None, :] < self.ncl[:, None]
@@ -1091,10 +1148,13 @@ class _Batch:
         ln = np.where(exists, self.len[:, :ncl_max], 0)
         base_pos = np.arange(B)[:, None] * n + st
         end_pos = base_pos + np.maximum(ln, 1) - 1
-        P_end = _np(dr.gather(mi.Float64, Pin, _u32(end_pos.reshape(-1)))).reshape(B, ncl_max)
-        P_beg = _np(dr.gather(mi.Float64, Pin, _u32(np.maximum(base_pos - 1, 0).reshape(-1))))
-        P_beg = np.where(st > 0, P_beg.reshape(B, ncl_max), 0.0)
-        Wc = np.where(exists & (ln > 0), P_end - P_beg, 0.0)  # sum_{p in C} ||R_p||
+        P_end = _np(dr.gather(mi.UInt64, Pin, _u32(end_pos.reshape(-1)))).astype(np.uint64)
+        P_end = P_end.reshape(B, ncl_max)
+        P_beg = _np(dr.gather(mi.UInt64, Pin, _u32(np.maximum(base_pos - 1, 0).reshape(-1))))
+        P_beg = P_beg.astype(np.uint64)
+        P_beg = np.where(st > 0, P_beg.reshape(B, ncl_max), np.uint64(0))
+        # sum_{p in C} q_p
+        Wc = np.where(exists & (ln > 0), P_end - P_beg, np.uint64(0)).astype(np.uint64)
         has_rep = Wc > 0
         num_cl = has_rep.sum(1)
         if (num_cl > c_max).any():
@@ -1110,20 +1170,21 @@ class _Batch:
             gslice = self.slices_b[bi]
             key_np = (gslice.astype(np.uint64) << np.uint64(40)) | (ki.astype(np.uint64) << np.uint64(16))
             uu = _uniform64(dr.gather(mi.UInt64, mi.UInt64(key_np), cidx) | mi.UInt64(t), self.seed)
-            beg = dr.gather(mi.Float64, _f64(P_beg[bi, ki]), cidx)
-            wcl = dr.gather(mi.Float64, _f64(Wc[bi, ki]), cidx)
+            beg = dr.gather(mi.UInt64, mi.UInt64(P_beg[bi, ki]), cidx)
+            wcl = dr.gather(mi.UInt64, mi.UInt64(Wc[bi, ki]), cidx)
             start_l = dr.gather(mi.UInt32, _u32(base_pos[bi, ki]), cidx)
             len_l = dr.gather(mi.UInt32, _u32(ln[bi, ki]), cidx)
-            target = beg + uu * wcl
+            off = dr.minimum(mi.UInt64(dr.floor(uu * mi.Float64(wcl))), wcl - 1)
+            target = beg + off
             kf = dr.binary_search(
-                0, n, lambda k: (k < len_l) & (dr.gather(mi.Float64, Pin, start_l + k, k < len_l) <= target))
+                0, n, lambda k: (k < len_l) & (dr.gather(mi.UInt64, Pin, start_l + k, k < len_l) <= target))
             kf = dr.minimum(kf, len_l - 1)
             j = start_l + kf
-            prev = dr.select(kf > 0, dr.gather(mi.Float64, Pin, j - 1, kf > 0), beg)
-            width = dr.gather(mi.Float64, Pin, j) - prev
-            # weight = W_R(C) / ||R_j||, both read from the same prefix sums: exactly the inverse of the
-            # probability with which j was drawn, so the estimator stays unbiased despite rounding
-            wgt = dr.select(width > 0, wcl / width, 0.0)
+            prev = dr.select(kf > 0, dr.gather(mi.UInt64, Pin, j - 1, kf > 0), beg)
+            width = dr.gather(mi.UInt64, Pin, j) - prev
+            # weight = sum_C q / q_j: exactly the inverse of the probability with which j was drawn,
+            # so the estimator is unbiased (q_j ~ ||R_j||, sum_C q ~ sum_{p in C} ||R_p||)
+            wgt = dr.select(width > 0, mi.Float64(wcl) / mi.Float64(width), 0.0)
             col = dr.gather(mi.UInt32, gl.order, dr.gather(mi.UInt32, self.state_q, j))
             out_slot = (dr.gather(mi.UInt32, _u32(gslice * c_max + slot_of[bi, ki]), cidx) * num_reps + t)
             dr.scatter(out_col, col, out_slot)

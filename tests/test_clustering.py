@@ -352,3 +352,60 @@ def test_degenerate_inputs():
     a, c = CL.initial_clusters(R1, 5, seed=1)
     res = CL.refine_clusters(R1, np.zeros((1, 0), np.int64), a, 12, seed=1, num_reps=3)
     assert res.num_clusters[0] == 12
+
+
+def test_best_cuts_match_a_brute_force_search():
+    # the device cut search of a split step against the obvious numpy search over bin boundaries
+    rng = np.random.default_rng(5)
+    dim, nbins = 6, 8
+    ns = rng.integers(1, 40, size=9)
+    ns[0] = 1  # a single sample has no valid cut
+    E = int(ns.sum())
+    L = rng.random((E, dim)).astype(np.float32) * rng.random((E, 1)).astype(np.float32)
+    w = np.sqrt((L.astype(np.float64) ** 2).sum(1)).astype(np.float32)
+    F = np.zeros((E, 2 * ((dim + 2) // 2)), np.float32)
+    F[:, :dim], F[:, dim] = L, w
+    cP = CL._Packed(dim, E)
+    u = F.view(np.uint32).astype(np.uint64)
+    cP.words = [mi.UInt64(u[:, 2 * m] | (u[:, 2 * m + 1] << np.uint64(32))) for m in range(cP.npk)]
+    seg = np.repeat(np.arange(len(ns)), ns)
+    bins = rng.integers(0, nbins, size=E)
+    key = seg * nbins + bins
+    order = np.argsort(key, kind="stable")
+    start = np.concatenate([[0], np.cumsum(ns)[:-1]])
+    bcut, ok = CL._best_cuts(cP, dim, nbins, mi.UInt32(order.astype(np.uint32)),
+                             mi.UInt32(key[order].astype(np.uint32)), start, ns)
+    for a in range(len(ns)):
+        sel = seg == a
+        best, arg = np.inf, nbins
+        for b in range(nbins):
+            left = sel & (bins <= b)
+            right = sel & (bins > b)
+            if left.sum() == 0 or right.sum() == 0:
+                continue
+            c = sum(max(w[m].astype(np.float64).sum() ** 2 - (L[m].astype(np.float64).sum(0) ** 2).sum(), 0)
+                    for m in (left, right))
+            if c < best * (1 - 1e-9):
+                best, arg = c, b
+        assert bcut[a] == arg and ok[a] == (arg < nbins), (a, bcut[a], arg)
+
+
+def test_all_zero_cluster_never_gets_a_representative():
+    # norms over 11 orders of magnitude and a large zero-norm cluster: a float prefix sum's rounding
+    # once gave that cluster a few ulps of weight, one slot too many and an internal error
+    rng = np.random.default_rng(4)
+    r, n, k = 3, 100_000, 20_000
+    Rn = np.zeros((r, n, 3), np.float32)
+    nzcol = rng.choice(n, k, replace=False)
+    Rn[:, nzcol] = rng.random((r, k, 3)).astype(np.float32) * (10.0 ** rng.uniform(-8, 3, k))[None, :, None]
+    R = mi.TensorXf(Rn)
+    assign, count = CL.initial_clusters(R, 300, seed=4)
+    res = CL.select_representatives_global(R, assign, 2, seed=3)
+    gnorm = np.sqrt((Rn.astype(np.float64) ** 2).sum((0, 2)))
+    a = assign.numpy()
+    Wc = np.bincount(a, weights=gnorm, minlength=count)
+    assert res.num_clusters[0] == (Wc > 0).sum() == count - 1
+    col = res.rep_col.numpy().reshape(res.c_max, 2)
+    w = res.rep_weight.numpy().reshape(res.c_max, 2)
+    assert (gnorm[col] > 0).all()
+    np.testing.assert_allclose(w * gnorm[col], Wc[a[col]], rtol=1e-4)
