@@ -21,9 +21,9 @@ gather points (rows of A) and VPLs (columns of A):
    throughput on the same gather points and VPLs / its total time.
 
 Settings: full = 320x180 pixels, 2 spp (gather points per pixel; 4 was planned, see the note in
-:func:`full_settings`), 100k VPLs, max_depth 8, four scenes, about 1.5-2 h on an idle 2-core machine
-(``--spp 1``: about 1 h); ``--quick`` = 48x27, 1 spp, 3k VPLs, two scenes, two sweep points per
-baseline, well under a minute with warm kernel caches (a few minutes cold, as in CI).
+:func:`full_settings`), 100k VPLs, max_depth 8, four scenes, 61 min measured on an idle 2-core
+machine (the vpl references are 22 of them); ``--quick`` = 48x27, 1 spp, 3k VPLs, two scenes, two
+sweep points per baseline, well under a minute with warm kernel caches (a few minutes cold, as in CI).
 
 Outputs in ``--out`` (default ``benchmarks/results/``, ``benchmarks/results/quick`` with ``--quick``):
 ``table2.md`` / ``table2.json``, ``fig1.png``, ``fig3_<scene>.png``, ``fig4_<scene>.png``,
@@ -127,8 +127,8 @@ def full_settings() -> Settings:
         notes=["2 spp instead of the planned 4: the brute-force vpl reference (m x n = 115200 x 100000 "
                "shadow rays at 2 spp) measured 17-38 M rays/s on an idle 2-core machine, i.e. 5-11 min "
                "per scene at 2 spp and 10-23 min at 4 spp; with the sweeps the run would take far more "
-               "than an hour at 4 spp (estimated 1.5-2 h at 2 spp; `--spp 1` for about 1 h, `--spp 4` "
-               "for the planned setting)."],
+               "than an hour at 4 spp (61 min measured at 2 spp on an idle machine; `--spp 4` for the "
+               "planned setting)."],
         scaling_vpls=[10_000, 30_000, 100_000, 300_000], scaling_vpls_resolution=(160, 90),
         scaling_vpls_spp=1,
         scaling_resolutions=[(80, 45), (160, 90), (320, 180)],
