@@ -218,6 +218,8 @@ class TransportMatrix:
                 dr.eval(out)
                 done += cur_r * cur_k
                 if self.progress is not None:
+                    # dr.eval only queues the kernel: wait for it, so the bar shows finished work
+                    dr.sync_thread()
                     self.progress(stage, done / total)
         dr.sync_thread()
         self.stats.add(stage, total, time.perf_counter() - t0)
