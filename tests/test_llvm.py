@@ -316,7 +316,11 @@ def test_already_imported_drjit_warns(tmp_path):
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
             select_libllvm()
-        print("WARN:", " ".join(str(x.message) for x in w))
+        print("WARN:", " ".join(str(x.message) for x in w), flush=True)
+        # skip interpreter teardown: drjit's shutdown with libLLVM 14 loaded sometimes hangs (seen
+        # once in CI after the warning was printed); the warning is what this test is about
+        import os
+        os._exit(0)
     """
     r = _run("import drjit\n" + textwrap.dedent(code), {"DRJIT_LIBLLVM_PATH": str(LIB14)})
     assert r.returncode == 0, r.stderr
