@@ -46,7 +46,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -54,13 +53,13 @@ import lightslice_mi  # noqa: F401  (variant, plugin registration; libLLVM: see 
 from benchmarks import figures
 from benchmarks.common import RESULTS, machine, shared_scenes
 from benchmarks.common import md_table as _md_table
+from benchmarks.throughput import raw_ray_test
 from lightslice_mi import metrics
 from lightslice_mi.imageio import write_exr, write_png
 from lightslice_mi.kernel import TransportMatrix
 from lightslice_mi.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.progress import set_quiet
 from lightslice_mi.scene import load_scene
-from lightslice_mi.vpl import VPLKind
 
 #: The four scenes, in the paper's order: scene file under the shared scenes -> paper analogue.
 SCENES: dict[str, str] = {
@@ -497,8 +496,8 @@ class SceneBench:
         target_rays = 20_000_000 if self.s.mode == "full" else 2_000_000
         k = int(min(valid.size, max(1, target_rays // max(n, 1))))
         rows = np.sort(np.random.default_rng(7).choice(valid, size=k, replace=False)).astype(np.uint32)
-        raw_rays(A, rows[: max(1, min(k, 4))])  # compile
-        rays, secs = raw_rays(A, rows)
+        raw_ray_test(A, rows[: max(1, min(k, 4))])  # compile
+        rays, secs = raw_ray_test(A, rows)
         rate = rays / secs
         shadow = int(integ.last_stats.get("shadow_rays", 0))
         return {"raw_rays": rays, "raw_seconds": secs, "raw_Mrays_per_s": rate / 1e6, "shadow_rays": shadow,
@@ -729,38 +728,6 @@ def budget_time(group: list[Render], bud: str, b: float) -> float | None:
     (b0, t0), (b1, t1) = pts[-2], pts[-1]
     slope = math.log(t1 / t0) / math.log(b1 / b0) if b1 != b0 and t1 > 0 and t0 > 0 else 1.0
     return t1 * (b / b1) ** max(slope, 0.0)
-
-
-def raw_rays(A: TransportMatrix, rows: np.ndarray) -> tuple[int, float]:
-    """Trace only the shadow ray of every (row in ``rows``, VPL) pair: the raw ``ray_test`` rate.
-
-    As :func:`benchmarks.throughput.raw_ray_test` but over an explicit list of (valid) rows, so that
-    sky pixels at the top of the image do not make the rate look better than it is.
-    """
-    n, chunk = A.n, A.chunk
-    nr = max(1, chunk // n)
-    gp, vp = A.gp, A.vpls
-    row_idx = mi.UInt32(rows)
-    total, t0 = 0, time.perf_counter()
-    for r0 in range(0, len(rows), nr):
-        cur = min(nr, len(rows) - r0)
-        idx = dr.arange(mi.UInt32, cur * n)
-        li = idx // dr.opaque(mi.UInt32, n)
-        i = dr.gather(mi.UInt32, row_idx, li + dr.opaque(mi.UInt32, r0))
-        j = idx - li * dr.opaque(mi.UInt32, n)
-        si = dr.zeros(mi.SurfaceInteraction3f)
-        si.p = dr.gather(mi.Point3f, gp.si.p, i)
-        si.n = dr.gather(mi.Normal3f, gp.si.n, i)
-        p = dr.gather(mi.Point3f, vp.p, j)
-        d = dr.gather(mi.Vector3f, vp.n, j)
-        is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
-        ray = dr.select(is_dir, si.spawn_ray(d), si.spawn_ray_to(p))
-        hit = A.scene.ray_test(ray)
-        count = dr.block_reduce(dr.ReduceOp.Add, mi.UInt32(hit), n, mode="symbolic")
-        dr.eval(count)
-        total += cur * n
-    dr.sync_thread()
-    return total, time.perf_counter() - t0
 
 
 # -------------------------------------------------------------------------------------------------

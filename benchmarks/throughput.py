@@ -15,35 +15,42 @@ import time
 
 import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
+import numpy as np
 
 import lightslice_mi  # noqa: F401  (libLLVM, variant)
 from benchmarks.common import md_table, shared_scenes, write_results  # noqa: E402
 from lightslice_mi.gather import sample_gather_points  # noqa: E402
 from lightslice_mi.kernel import TransportMatrix  # noqa: E402
 from lightslice_mi.scene import load_scene  # noqa: E402
-from lightslice_mi.vpl import generate_vpls  # noqa: E402
+from lightslice_mi.vpl import VPLKind, generate_vpls  # noqa: E402
 
 SCENES = ["staircase2/scene.xml", "sponza/sunsky.xml"]
 
 
-def raw_ray_test(A: TransportMatrix, rows: int) -> tuple[int, float]:
-    """Trace the shadow ray of every pair of the first ``rows`` rows; no shading. Returns (rays, s)."""
+def raw_ray_test(A: TransportMatrix, rows: int | np.ndarray) -> tuple[int, float]:
+    """Trace only the shadow ray of every (row, VPL) pair; no shading. Returns (rays, seconds).
+
+    ``rows``: the first ``rows`` rows, or an explicit array of row indices (e.g. only valid gather
+    points, so that sky pixels do not make the rate look better than it is).
+    """
+    row_idx = np.arange(rows) if isinstance(rows, (int, np.integer)) else np.asarray(rows)
     n, chunk = A.n, A.chunk
     nr = max(1, chunk // n)
     gp, vp = A.gp, A.vpls
+    row_dr = mi.UInt32(row_idx.astype(np.uint32))
     total, t0 = 0, time.perf_counter()
-    for r0 in range(0, rows, nr):
-        cur = min(nr, rows - r0)
+    for r0 in range(0, len(row_idx), nr):
+        cur = min(nr, len(row_idx) - r0)
         idx = dr.arange(mi.UInt32, cur * n)
         li = idx // dr.opaque(mi.UInt32, n)
-        i = li + dr.opaque(mi.UInt32, r0)
+        i = dr.gather(mi.UInt32, row_dr, li + dr.opaque(mi.UInt32, r0))
         j = idx - li * dr.opaque(mi.UInt32, n)
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.p = dr.gather(mi.Point3f, gp.si.p, i)
         si.n = dr.gather(mi.Normal3f, gp.si.n, i)
         p = dr.gather(mi.Point3f, vp.p, j)
         d = dr.gather(mi.Vector3f, vp.n, j)
-        is_dir = dr.gather(mi.UInt32, vp.kind, j) == 2
+        is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
         ray = dr.select(is_dir, si.spawn_ray(d), si.spawn_ray_to(p))
         hit = A.scene.ray_test(ray)
         count = dr.block_reduce(dr.ReduceOp.Add, mi.UInt32(hit), n, mode="symbolic")

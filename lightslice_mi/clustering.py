@@ -432,6 +432,7 @@ class _Global:
     gnorm_q: mi.Float     # ||R_p|| in q order
     n_pos: int            # columns with ||R_p|| > 0
     rep_init: int         # global clusters with a nonzero weight
+    gnorm_sum: float      # sum_p ||R_p|| (float64)
     n2q: mi.Float | None = None  # (r*n,) ||R_{j,p}||^2 per row j, columns in q order
 
 
@@ -464,7 +465,7 @@ def _prepare_global(R: mi.TensorXf, assign: mi.UInt32) -> _Global:
         n2q = dr.fma(v, v, n2q)
     dr.eval(n2q)
     return _Global(R, r, n, gnorm, order, g_start, cG, gq, gnorm_q, int((gn > 0).sum()), int((gw > 0).sum()),
-                   n2q)
+                   float(gw.sum()), n2q)
 
 
 def _local_norms(gl: _Global, rows_b: np.ndarray) -> mi.Float:
@@ -916,20 +917,18 @@ class _Batch:
         jj = mi.UInt32(dr.floor(mi.Float64(j) * mi.Float64(nz_l) / mi.Float64(ns_l)))
         s_tidx_dr = dr.gather(mi.UInt32, _u32(seg_start), sseg) + jj  # T index of each sampled column
         skey = dr.gather(mi.UInt32, binT, s_tidx_dr) + sseg * nbins
+        sperm = dr.argsort(skey)
+        s_e = dr.gather(mi.UInt32, eT, dr.gather(mi.UInt32, s_tidx_dr, sperm))  # sorted by (seg, bin)
         if self.cP.split:
-            # sort the sample by (cluster, bin) and let one lane per cluster find its cut
-            sperm = dr.argsort(skey)
+            # one lane per cluster walks its sorted sample and finds the cut
             s_key = dr.gather(mi.UInt32, skey, sperm)
-            s_e = dr.gather(mi.UInt32, eT, dr.gather(mi.UInt32, s_tidx_dr, sperm))
             dr.eval(s_key, s_e)
             _tick(st, "sample", tk)
             # 4. best cut: minimise cost(left) + cost(right) over bin boundaries, both sides non-empty
             bcut, ok = _best_cuts(self.cP, dim, nbins, s_e, s_key, ss_start, ns)
         else:
-            sperm = dr.argsort(skey)
             scnt = dr.zeros(mi.UInt32, A * nbins)
             dr.scatter_reduce(dr.ReduceOp.Add, scnt, mi.UInt32(1), skey)
-            s_e = dr.gather(mi.UInt32, eT, dr.gather(mi.UInt32, s_tidx_dr, sperm))  # sorted by (seg, bin)
             dr.eval(scnt, s_e)
             scnt_np = _np(scnt).astype(np.int64).reshape(A, nbins)
             slot_start = np.concatenate([[0], np.cumsum(scnt_np.reshape(-1))[:-1]])
@@ -1137,8 +1136,7 @@ class _Batch:
         self._finalize_state()
         # sum_j q_j <= 2^61 + n per slice: no uint64 overflow, and 2^61 / sum ||R|| units keep even a
         # column holding 1e-12 of the total norm within 1e-6 of its exact share
-        gsum = float(np.asarray(dr.sum(mi.Float64(gl.gnorm_q)).numpy()).reshape(-1)[0]) if n else 0.0
-        scale = (2.0**61) / gsum if gsum > 0 else 0.0
+        scale = (2.0**61) / gl.gnorm_sum if gl.gnorm_sum > 0 else 0.0
         qn = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, gl.gnorm_q, self.state_q)) * scale))
         Pin = dr.block_prefix_sum(qn, n, exclusive=False)
         dr.eval(Pin)
