@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import platform
@@ -13,6 +14,24 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
+
+
+#: Modules that neither the ``vpl`` reference nor Mitsuba's ``path`` runs: changing them keeps their
+#: cached images valid.
+NOT_IN_REFERENCE = {"clustering.py", "slicing.py", "lighttree.py", "pictures.py", "cli.py", "compare.py",
+                    "metrics.py", "imageio.py",
+                    "lightslice.py", "mrcs.py", "lightcuts.py"}
+
+
+def reference_version() -> str:
+    """Hash of every source file a ``vpl`` (or ``path``) render runs: scene loading, gather points,
+    VPLs, the matrix-element kernel and the integrator base."""
+    h = hashlib.sha1()
+    for path in sorted((ROOT / "lightslice_mi").glob("*.py")) + sorted((ROOT / "integrators").glob("*.py")):
+        if path.name not in NOT_IN_REFERENCE:
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def shared_scenes() -> Path:

@@ -51,7 +51,7 @@ import numpy as np
 
 import lightslice_mi  # noqa: F401  (variant, plugin registration; libLLVM: see benchmarks/__init__.py)
 from benchmarks import figures
-from benchmarks.common import RESULTS, machine, shared_scenes
+from benchmarks.common import RESULTS, machine, reference_version, shared_scenes
 from benchmarks.common import md_table as _md_table
 from benchmarks.throughput import raw_ray_test
 from lightslice_mi import metrics
@@ -262,9 +262,11 @@ class Runner:
         self.planned = 0
         self.t_start = time.perf_counter()
         self.code = code_version()
+        self.code_ref = reference_version()  # what vpl and path renders depend on
 
     def _cache_path(self, key: str, method: str, props: dict, spp: int, res: tuple[int, int]) -> Path:
-        ident = json.dumps([key, method, sorted(props.items()), spp, list(res), self.code], default=str)
+        code = self.code_ref if method in ("vpl", "path") else self.code
+        ident = json.dumps([key, method, sorted(props.items()), spp, list(res), code], default=str)
         return self.out / "cache" / key / f"{method}_{hashlib.sha1(ident.encode()).hexdigest()[:16]}.npz"
 
     def render(self, scene: mi.Scene, key: str, method: str, props: dict[str, Any], role: str,

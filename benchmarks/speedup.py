@@ -3,15 +3,20 @@
     python -m benchmarks.speedup [--quick] [--resolution 320x180] [--spp 4] [--vpls 100000]
 
 Per scene: the ``vpl`` reference and LightSlice at its defaults render the same gather points and VPLs
-(same seed). Reported: both times, the speedup, LightSlice's average relative error, its stage times,
-and the share of its time spent in ray tracing, estimated two ways: the time of its two ray-tracing
-stages (slice sampling, reconstruction) over the total, and its shadow-ray count divided by the raw
+(same seed). The reference is cached under ``results/cache/speedup/`` keyed by scene, settings and a hash of
+the sources it runs (everything but the LightSlice-only stages), so LightSlice can be re-measured
+without re-rendering the reference; ``--refs-only`` renders just the references. Reported: both times,
+the speedup, LightSlice's average relative error, its stage times, and the share of its time spent in
+ray tracing, estimated two ways: the time of its two ray-tracing stages (slice sampling, reconstruction)
+over the total, and its shadow-ray count divided by the raw
 ``scene.ray_test`` throughput measured on the same gather points and VPLs.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import time
 
 import lightslice_mi  # noqa: F401  (selects libLLVM before mitsuba loads drjit)
@@ -20,7 +25,7 @@ import lightslice_mi  # noqa: F401  (selects libLLVM before mitsuba loads drjit)
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.common import md_table, shared_scenes, write_results  # noqa: E402
+from benchmarks.common import RESULTS, md_table, reference_version, shared_scenes, write_results  # noqa: E402
 from benchmarks.throughput import raw_ray_test  # noqa: E402
 from lightslice_mi import metrics  # noqa: E402
 from lightslice_mi.kernel import TransportMatrix  # noqa: E402
@@ -30,18 +35,36 @@ from lightslice_mi.scene import load_scene  # noqa: E402
 SCENES = ["staircase2/scene.xml", "veach-ajar/scene.xml", "sponza/sunsky.xml"]
 
 
+def reference(scene: mi.Scene, rel: str, res: tuple[int, int], spp: int,
+              nv: int) -> tuple[np.ndarray, float, bool]:
+    """The ``vpl`` image and its render time (seed 0), from the cache when the same sources rendered it."""
+    ident = f"{rel}|{res[0]}x{res[1]}|{spp}|{nv}|{reference_version()}"
+    cache = RESULTS / "cache" / "speedup" / f"vpl_{hashlib.sha1(ident.encode()).hexdigest()[:16]}.npz"
+    if cache.is_file():
+        with np.load(cache, allow_pickle=False) as z:
+            return z["image"], float(json.loads(str(z["meta"]))["seconds"]), True
+    ref_int = mi.load_dict({"type": "vpl", "num_vpls": nv})
+    t0 = time.perf_counter()
+    ref = np.array(ref_int.render(scene, seed=0))[..., :3]
+    secs = time.perf_counter() - t0
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(cache, image=ref, meta=json.dumps({"seconds": secs, "ident": ident}))
+    return ref, secs, False
+
+
+def load(rel: str, res: tuple[int, int], spp: int) -> mi.Scene:
+    return load_scene(shared_scenes() / rel, resolution=res, spp=spp,
+                      params={"integrator": "path", "max_depth": 8})
+
+
 def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
-    scene = load_scene(shared_scenes() / rel, resolution=res, spp=spp,
-                       params={"integrator": "path", "max_depth": 8})
+    scene = load(rel, res, spp)
     ls = mi.load_dict({"type": "lightslice", "num_vpls": nv})
     ls.render(scene, seed=1)  # warm-up: Dr.Jit compiles (and caches) the kernels once
     t0 = time.perf_counter()
     img = np.array(ls.render(scene, seed=0))[..., :3]
     t_ls = time.perf_counter() - t0
-    ref_int = mi.load_dict({"type": "vpl", "num_vpls": nv})
-    t0 = time.perf_counter()
-    ref = np.array(ref_int.render(scene, seed=0))[..., :3]
-    t_ref = time.perf_counter() - t0
+    ref, t_ref, cached = reference(scene, rel, res, spp, nv)
     st = ls.last_stats
     tm = st["times"]
     A = TransportMatrix(scene, ls.last_gather, ls.last_vpls, ls.clamp, ls.max_depth)
@@ -52,7 +75,7 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
     row = {
         "scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": st["vpls"],
         "slices": st["slices"], "columns": st["columns"], "rays_per_pixel": st["rays_per_pixel"],
-        "vpl_s": t_ref, "lightslice_s": t_ls, "speedup": t_ref / t_ls,
+        "vpl_s": t_ref, "vpl_cached": cached, "lightslice_s": t_ls, "speedup": t_ref / t_ls,
         "avg_rel_error": metrics.avg_relative_error(img, ref), "l2_error": metrics.l2_error(img, ref),
         "gather_vpls_s": tm["gather"] + tm["vpls"], "slicing_s": tm["slicing"],
         "slice_sampling_s": tm["slice_sampling"], "initial_clustering_s": tm["initial_clustering"],
@@ -71,6 +94,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--vpls", type=int, default=100_000)
     ap.add_argument("--scenes", default=",".join(SCENES))
+    ap.add_argument("--refs-only", action="store_true", help="only render (and cache) the vpl references")
     args = ap.parse_args(argv)
     set_quiet(True)
     if args.quick:
@@ -78,10 +102,16 @@ def main(argv: list[str] | None = None) -> None:
     else:
         w, h = (int(v) for v in args.resolution.split("x"))
         res, spp, nv, scenes = (w, h), args.spp, args.vpls, args.scenes.split(",")
+    if args.refs_only:
+        for rel in scenes:
+            _, secs, cached = reference(load(rel, res, spp), rel, res, spp, nv)
+            print(f"{rel}: vpl {secs:.1f} s{' [cached]' if cached else ''}", flush=True)
+        return
     rows = [run_scene(rel, res, spp, nv) for rel in scenes]
     cols = [("scene", "scene"), ("resolution", "res"), ("spp", "spp"), ("vpls", "VPLs"), ("slices", "slices"),
             ("columns", "columns"), ("rays_per_pixel", "rays/pixel"), ("vpl_s", "vpl (s)"),
-            ("lightslice_s", "LightSlice (s)"), ("speedup", "speedup"), ("avg_rel_error", "avg rel. error"),
+            ("vpl_cached", "vpl from cache"), ("lightslice_s", "LightSlice (s)"),
+            ("speedup", "speedup"), ("avg_rel_error", "avg rel. error"),
             ("l2_error", "L2"), ("gather_vpls_s", "gather+VPLs (s)"),
             ("slice_sampling_s", "slice sampling (s)"),
             ("initial_clustering_s", "init. clustering (s)"), ("refinement_s", "refinement (s)"),

@@ -25,7 +25,8 @@ _MISSING = object()
 
 
 def read_prop(props: mi.Properties, plugin: str, name: str, default: Any, kind: type,
-              minimum: float | None = None, maximum: float | None = None, min_inclusive: bool = True) -> Any:
+              minimum: float | None = None, maximum: float | None = None, min_inclusive: bool = True,
+              max_inclusive: bool = True) -> Any:
     """Read and validate one plugin property; raise a one-line :class:`LightsliceError` if bad."""
     value = props[name] if name in props else _MISSING
     if value is _MISSING:
@@ -44,10 +45,11 @@ def read_prop(props: mi.Properties, plugin: str, name: str, default: Any, kind: 
         if not isinstance(value, bool):
             raise LightsliceError(f"{plugin}: property '{name}' must be true or false, got {value!r}")
     low_bad = minimum is not None and (value < minimum if min_inclusive else value <= minimum)
-    if low_bad or (maximum is not None and value > maximum):
+    high_bad = maximum is not None and (value > maximum if max_inclusive else value >= maximum)
+    if low_bad or high_bad:
         rng = f"{'>=' if min_inclusive else '>'} {minimum}" if minimum is not None else ""
         if maximum is not None:
-            rng += (" and " if rng else "") + f"<= {maximum}"
+            rng += (" and " if rng else "") + f"{'<=' if max_inclusive else '<'} {maximum}"
         raise LightsliceError(f"{plugin}: property '{name}' = {value!r} is out of range (must be {rng})")
     return value
 

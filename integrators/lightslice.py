@@ -38,10 +38,21 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        al.'s multi-set sampling into ``initial_fraction`` x ``columns`` clusters C_k^R.
     4. **Per-slice refinement** (:func:`~lightslice_mi.clustering.refine_clusters`): per slice the local
        matrix L_i (rows of S_i and its ``neighbors`` nearest slices); the highest-cost cluster is split
-       until the slice has ``columns`` clusters C_k^{L_i}; all slices in lock step.
-    5. **Per-slice reconstruction**: s = spp representatives per cluster, drawn proportional to
-       ||R_j|| with weight (sum_{p in C} ||R_p||) / ||R_j||; sample t of a pixel uses representative t,
-       and only the slice's own rows of each representative column are traced.
+       until the slice has ``columns`` clusters C_k^{L_i}; all slices in lock step. The columns of L_i
+       are clustered by their luminance (k+1 coordinates instead of 3(k+1) RGB ones): measured 25-45 %
+       less refinement time for 0.92x-1.08x the error (320x180, 2 spp: sunsky 1.74 -> 1.88 %,
+       veach-ajar 0.94 -> 0.99 %, envmap 2.58 -> 2.58 %, staircase2 12.4 -> 11.4 %).
+    5. **Per-slice reconstruction**: s = spp representatives per cluster C_k^{L_i}, drawn with
+       probability p_j proportional to (1 - a) ||R_j|| / sum ||R|| + a ||L_j^i|| / sum ||L^i||, a =
+       ``local_share``, with weight 1 / p_j (the paper: a = 0, global norm ||R_j||, weight
+       (sum_{p in C} ||R_p||) / ||R_j||); sample t of a pixel uses representative t, and only the
+       slice's own rows of each representative column are traced. The local norm follows the rows the
+       slice's gather points resemble, so a VPL that is bright only far away (a highlight or an
+       unclamped 1/d^2 peak in some other slice's row) is no longer drawn often for this slice; the
+       global part keeps every column with ||R_j|| > 0 drawable, so the estimate stays unbiased.
+       Measured at 320x180, 2 spp, 100k VPLs (average relative error, a = 0 -> 0.8): sponza/sunsky
+       3.82 -> 1.74 %, veach-ajar 1.86 -> 0.94 %, sponza/envmap 3.13 -> 2.58 %, staircase2
+       14.7 -> 12.4 % (a = 0.5: 2.01, 1.28, 2.39, 10.1 %), at no measurable cost in time.
 
     .. pluginparameters::
 
@@ -49,40 +60,52 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
      * - columns
        - |int|
-       - Cluster budget per slice (representative columns per slice), the paper's 400. (Default: 400)
+       - Cluster budget per slice (representative columns per slice); the paper uses 400. Measured at
+         320x180, 4 spp, 100k VPLs with automatic slices (average relative error, time): sponza/sunsky
+         400 -> 1.89 %, 16.2 s; 500 -> 1.70 %, 17.6 s; veach-ajar 400 -> 1.18 %, 10.9 s; 500 -> 0.93 %,
+         12.2 s. (Default: 500)
      * - max_slice_size
        - |int|
-       - Largest number of gather points in one slice; 0 = automatic, max(64, m / 512) for m gather
-         points, i.e. about 500-1000 slices (the authors stop at m / 300; measured on
-         ``sponza/sunsky`` at 128x72, 2 spp, 20k VPLs: 64 -> 2.2 %, 96 -> 3.1 %, 128 -> 4.3 % average
-         relative error at 400 columns). (Default: 0)
+       - Largest number of gather points in one slice; 0 = automatic, max(64, m / 300) for m gather
+         points (the authors' rule), i.e. about 300-600 slices. Measured at 320x180, 4 spp, 100k VPLs,
+         400 columns: slices of <= 450 / 768 / 900 gather points give sponza/sunsky 1.35 / 1.89 /
+         1.92 % in 22.2 / 16.2 / 15.4 s and veach-ajar 0.90 / 1.18 / 1.49 % in 13.9 / 10.9 / 10.1 s:
+         fewer, larger slices trade a little accuracy for less slice sampling and refinement (at 500
+         columns, m / 300 slices: 0.93 % in 12.2 s on veach-ajar, 1.70 % in 17.6 s on sunsky).
+         (Default: 0)
      * - neighbors
        - |int|
        - Neighbouring slices whose rows join L_i. (Default: 8)
      * - initial_fraction
        - |float|
        - Initial (global) clusters as a fraction of ``columns``. (Default: 0.3)
+     * - local_share
+       - |float|
+       - Share of a representative's draw probability that follows its local norm ||L_j^i|| instead of
+         the global ||R_j|| (0 = the paper's global norm; see step 5). In [0, 1). (Default: 0.8)
     """
 
     plugin_name = "lightslice"
 
     def __init__(self, props: mi.Properties) -> None:
         name = self.plugin_name
-        self.columns = read_prop(props, name, "columns", 400, int, 1, 1_000_000)
+        self.columns = read_prop(props, name, "columns", 500, int, 1, 1_000_000)
         # 0 = automatic; a negative size is an error.
         self.max_slice_size = read_prop(props, name, "max_slice_size", 0, int, 0, 1 << 30)
         self.neighbors = read_prop(props, name, "neighbors", 8, int, 0, 1024)
         self.initial_fraction = read_prop(props, name, "initial_fraction", 0.3, float, 0.0, 1.0,
                                           min_inclusive=False)
+        self.local_share = read_prop(props, name, "local_share", 0.8, float, 0.0, 1.0, max_inclusive=False)
         super().__init__(props)
         self.last_slices: Slices | None = None
-        self.last_R: np.ndarray | None = None
+        self.last_R: mi.TensorXf | None = None
         self.last_assign: np.ndarray | None = None
         self.last_clusters: PerSliceClusters | None = None
 
     def describe(self) -> str:
         return (f"columns = {self.columns}, max_slice_size = {self.max_slice_size}, "
-                f"neighbors = {self.neighbors}, initial_fraction = {self.initial_fraction}")
+                f"neighbors = {self.neighbors}, initial_fraction = {self.initial_fraction}, "
+                f"local_share = {self.local_share}")
 
     # ---------------------------------------------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
@@ -102,7 +125,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         extent = A.scene.bbox().extents()
         scale = float(dr.mean(extent)) / 8.0 if A.scene.bbox().valid() else 1.0
         x6 = embed_6d(gp.si.p, gp.si.sh_frame.n, gp.valid, scale)
-        max_size = self.max_slice_size or max(64, -(-gp.m // 512))
+        max_size = self.max_slice_size or max(64, -(-gp.m // 300))
         slices = build_slices(x6, gp.valid, max_size)
         r = slices.count
         times["slicing"] = time.perf_counter() - t0
@@ -110,8 +133,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         # 2. Slice sampling: R = rows of A at one random gather point per slice.
         t0 = time.perf_counter()
         reps = sample_representatives(slices, seed)
-        R_np = A.rows(reps, stage="slice sampling")
-        R = mi.TensorXf(R_np)
+        R = A.rows_tensor(reps, stage="slice sampling")
         times["slice_sampling"] = time.perf_counter() - t0
 
         # 3. Initial (global) light clustering of the columns of R.
@@ -124,7 +146,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         t0 = time.perf_counter()
         k = min(self.neighbors, max(r - 1, 0))
         nb = neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
-        clusters = refine_clusters(R, nb, assign, self.columns, seed, num_reps=gp.spp)
+        clusters = refine_clusters(R, nb, assign, self.columns, seed, num_reps=gp.spp,
+                                   local_share=self.local_share)
         times["refinement"] = time.perf_counter() - t0
 
         # 5. Per-slice reconstruction: gather point i (sample t = i mod s) of slice S uses the t-th
@@ -156,7 +179,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             reconstruction_rays=recon_rays, clustering=clusters.stats, times=times,
         )
         self.last_slices = slices
-        self.last_R = R_np
+        self.last_R = R
         self.last_assign = np.asarray(assign)
         self.last_clusters = clusters
         return estimate
@@ -172,7 +195,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         """The last render's reduced matrix R (rows = slices, columns = VPLs by cluster), uint8."""
         if self.last_R is None:
             raise RuntimeError("matrix_picture(): render a scene first")
-        return matrix_picture(self.last_R, self.last_assign)
+        return matrix_picture(self.last_R.numpy(), self.last_assign)
 
 
 mi.register_integrator("lightslice", lambda props: LightSliceIntegrator(props))

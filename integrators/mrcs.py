@@ -66,7 +66,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
         self.rows = read_prop(props, name, "rows", 300, int, 1, 1_000_000)
         self.columns = read_prop(props, name, "columns", 900, int, 1, 10_000_000)
         super().__init__(props)
-        self.last_R: np.ndarray | None = None
+        self.last_R: mi.TensorXf | None = None
         self.last_assign: np.ndarray | None = None
 
     def describe(self) -> str:
@@ -85,8 +85,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
 
         t0 = time.perf_counter()
         rows = stratified_rows(gp.grid, gp.spp, min(self.rows, gp.m), seed)
-        R_np = A.rows(mi.UInt32(rows), stage="row sampling")
-        R = mi.TensorXf(R_np)
+        R = A.rows_tensor(mi.UInt32(rows), stage="row sampling")
         times["row_sampling"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -113,7 +112,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
         stats.update(rows=len(rows), columns=self.columns, clusters=int(count), represented_clusters=used,
                      shadow_rays=len(rows) * A.n + gp.m * used, row_sampling_rays=len(rows) * A.n,
                      column_rays=gp.m * used, clustering=clusters.stats, times=times)
-        self.last_R = R_np
+        self.last_R = R
         self.last_assign = np.asarray(assign)
         return estimate
 
@@ -121,7 +120,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
         """The last render's reduced matrix R (rows = sampled pixels, columns = VPLs by cluster)."""
         if self.last_R is None:
             raise RuntimeError("matrix_picture(): render a scene first")
-        return matrix_picture(self.last_R, self.last_assign)
+        return matrix_picture(self.last_R.numpy(), self.last_assign)
 
 
 mi.register_integrator("mrcs", lambda props: MRCSIntegrator(props))

@@ -69,6 +69,13 @@ DEFAULT_MIN_LOCAL_SHARE = 1e-3
 DEFAULT_CUT_SAMPLE = 64
 #: Default memory budget (bytes) for the per-batch refinement state.
 DEFAULT_BATCH_BYTES = 2_000_000_000
+#: Per-slice refinement clusters the luminance of L_i's columns (k+1 coordinates) instead of RGB (3(k+1))
+#: when L_i has at least LUMINANCE_MIN_ROWS rows (with one row every luminance column is the same
+#: direction, and nothing could be split).
+DEFAULT_LUMINANCE = True
+LUMINANCE_MIN_ROWS = 4
+#: Rec. 709 luminance weights.
+LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 
 @dataclass
@@ -434,9 +441,10 @@ class _Global:
     rep_init: int         # global clusters with a nonzero weight
     gnorm_sum: float      # sum_p ||R_p|| (float64)
     n2q: mi.Float | None = None  # (r*n,) ||R_{j,p}||^2 per row j, columns in q order
+    ch: int = 3           # coordinates per row of a local column: 3 (RGB) or 1 (luminance)
 
 
-def _prepare_global(R: mi.TensorXf, assign: mi.UInt32) -> _Global:
+def _prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False) -> _Global:
     r, n = _shape_rn(R)
     assign = mi.UInt32(assign)
     if dr.width(assign) != n:
@@ -460,12 +468,18 @@ def _prepare_global(R: mi.TensorXf, assign: mi.UInt32) -> _Global:
     j = lane // n
     base = (j * n + dr.gather(mi.UInt32, order, lane - j * n)) * 3
     n2q = mi.Float(0.0)
-    for ch in range(3):
-        v = dr.gather(mi.Float, R.array, base + ch)
-        n2q = dr.fma(v, v, n2q)
+    if luminance:
+        y = mi.Float(0.0)
+        for ch in range(3):
+            y = dr.fma(dr.gather(mi.Float, R.array, base + ch), LUMINANCE[ch], y)
+        n2q = y * y
+    else:
+        for ch in range(3):
+            v = dr.gather(mi.Float, R.array, base + ch)
+            n2q = dr.fma(v, v, n2q)
     dr.eval(n2q)
     return _Global(R, r, n, gnorm, order, g_start, cG, gq, gnorm_q, int((gn > 0).sum()), int((gw > 0).sum()),
-                   float(gw.sum()), n2q)
+                   float(gw.sum()), n2q, 1 if luminance else 3)
 
 
 def _local_norms(gl: _Global, rows_b: np.ndarray) -> mi.Float:
@@ -516,24 +530,35 @@ def _splittable(w_iq: mi.Float, B: int, n: int, min_share: float) -> mi.Bool:
 def _plan_batches(gl: _Global, rows: np.ndarray, min_share: float, budget_bytes: int):
     """Greedy batches of consecutive slices whose refinement state fits ``budget_bytes``.
 
-    A pre-pass counts the splittable columns E_i of every slice (local norms from the per-row norms);
-    a slice then costs ~28 bytes per column (full state and set-up temporaries) plus
-    (8 ceil((dim+2)/2) + 12) bytes per splittable column (the compact state).
+    A pre-pass computes the local norms ||L_p^i|| and the splittable columns E_i of every slice; a
+    slice then costs ~32 bytes per column (full state, local norms and set-up temporaries) plus
+    (8 ceil((dim+2)/2) + 12) bytes per splittable column (the compact state). The pre-pass keeps
+    its norms and flags (5 bytes per entry of R's r x n, a fraction of R itself) so that no batch
+    computes them again: returns ``(batches, pre)`` with ``pre(a, b)`` -> (norms, flags) of slices
+    a..b-1.
     """
     nsl, nr = rows.shape
     n = gl.n
-    npk = (3 * nr + 2) // 2
+    npk = (gl.ch * nr + 2) // 2
     chunk = int(max(1, min(nsl, 400_000_000 // (12 * n))))
     E = np.zeros(nsl, np.int64)
-    cache = {}
+    keep = nsl * n < 2**32
+    w_all = dr.empty(mi.Float, nsl * n) if keep and chunk < nsl else None
+    f_all = dr.empty(mi.Bool, nsl * n) if w_all is not None else None
+    w = flag = None
     for a in range(0, nsl, chunk):
         b = min(nsl, a + chunk)
         w = _local_norms(gl, rows[a:b])
         flag = _splittable(w, b - a, n, min_share)
         E[a:b] = _np(dr.block_sum(mi.UInt32(flag), n)).astype(np.int64)
-        if a == 0 and b == nsl:
-            cache[(a, b)] = (w, flag)  # reused if all slices end up in one batch
-    cost = 28 * n + E * (8 * npk + 12)
+        if w_all is not None:
+            dst = dr.arange(mi.UInt32, (b - a) * n) + a * n
+            dr.scatter(w_all, w, dst)
+            dr.scatter(f_all, flag, dst)
+            dr.eval(w_all, f_all)
+    if keep and w_all is None:  # one chunk: it holds every slice
+        w_all, f_all = w, flag
+    cost = 32 * n + E * (8 * npk + 12)
     out, a = [], 0
     while a < nsl:
         b, acc = a, 0
@@ -542,7 +567,18 @@ def _plan_batches(gl: _Global, rows: np.ndarray, min_share: float, budget_bytes:
             b += 1
         out.append((a, b))
         a = b
-    return out, {k: v for k, v in cache.items() if k in out}
+
+    def pre(a: int, b: int):
+        if w_all is None:
+            return None
+        if a == 0 and b == nsl:
+            return w_all, f_all
+        src = dr.arange(mi.UInt32, (b - a) * n) + a * n
+        wb, fb = dr.gather(mi.Float, w_all, src), dr.gather(mi.Bool, f_all, src)
+        dr.eval(wb, fb)
+        return wb, fb
+
+    return out, pre
 
 
 def _unpack(v: mi.UInt64):
@@ -700,13 +736,15 @@ class _Batch:
     """
 
     def __init__(self, gl: _Global, slices_b: np.ndarray, n_slices: int, rows_b: np.ndarray, budget: int,
-                 seed: int, nbins: int, min_share: float, sample: int, stats: dict, pre=None):
+                 seed: int, nbins: int, min_share: float, sample: int, stats: dict, pre=None,
+                 local_share: float = 0.0):
         self.gl, self.slices_b, self.n_slices = gl, slices_b, n_slices
+        self.local_share = float(local_share)
         self.budget, self.seed, self.nbins, self.stats = budget, int(seed), int(nbins), stats
         self.sample = int(sample)
         n = gl.n
         B, nr = rows_b.shape
-        self.B, self.nr, self.dim, self.n = B, nr, 3 * nr, n
+        self.B, self.nr, self.dim, self.n = B, nr, gl.ch * nr, n
         t0 = time.perf_counter()
         if B * n >= 2**32:
             raise LightsliceError(
@@ -722,6 +760,8 @@ class _Batch:
         _tick(stats, "setup_layout", tk)
         self._compact(w_iq, flag)
         _tick(stats, "setup_compact", tk)
+        # the representatives' draw needs ||L_p^i|| again when it mixes in the local norms
+        self.w_iq = w_iq if self.local_share > 0 else None
         del w_iq, flag
         self.cstart0 = self.cbase[:, None] + nz_before  # compact start of (slice, global cluster)
         sums = _range_sums(self.cP, self.dim, None, self.cstart0.reshape(-1),
@@ -777,11 +817,18 @@ class _Batch:
         self.sp = dr.arange(mi.UInt32, E)
         R_arr = self.gl.R.array
 
+        ch = self.gl.ch
+
         def coord(ce, pe, we, d):
             """Float d of the packed entry: L_d (d < dim), ||L|| (d == dim), 0 beyond."""
             dc = dr.minimum(d, dim - 1)
-            row = dr.gather(mi.UInt32, self.rl_dr, ce * nr + dc // 3)
-            v = dr.gather(mi.Float, R_arr, (row * n + pe) * 3 + dc % 3, d < dim)
+            row = dr.gather(mi.UInt32, self.rl_dr, ce * nr + dc // ch)
+            if ch == 3:
+                v = dr.gather(mi.Float, R_arr, (row * n + pe) * 3 + dc % 3, d < dim)
+            else:  # luminance of the RGB element
+                v = mi.Float(0.0)
+                for c in range(3):
+                    v = dr.fma(dr.gather(mi.Float, R_arr, (row * n + pe) * 3 + c, d < dim), LUMINANCE[c], v)
             return dr.select(d == dim, we, dr.select(d < dim, v, 0.0))
 
         def pack(lo, hi):
@@ -1121,7 +1168,11 @@ class _Batch:
 
     # -- Per-Slice Reconstruction ----------------------------------------------------------------
     def representatives(self, num_reps: int, c_max: int, out_col: mi.UInt32, out_w: mi.Float) -> np.ndarray:
-        """Draw ``num_reps`` representatives per cluster, probability ||R_j|| over all its members.
+        """Draw ``num_reps`` representatives per cluster over all its members, with probability
+        proportional to the global norm ||R_j|| (the paper), or, with ``local_share`` = a > 0, to the
+        mixture (1 - a) ||R_j|| / sum_p ||R_p|| + a ||L_j^i|| / sum_p ||L_p^i|| of the global and the
+        slice's local norm (the local norm follows the slice's own rows, e.g. a glossy highlight seen
+        only there; the global part keeps every column with ||R_j|| > 0 drawable).
 
         Writes slot (slice*c_max + k)*s + t of ``out_col``/``out_w``; returns the clusters with a
         representative per slice.
@@ -1136,8 +1187,17 @@ class _Batch:
         self._finalize_state()
         # sum_j q_j <= 2^61 + n per slice: no uint64 overflow, and 2^61 / sum ||R|| units keep even a
         # column holding 1e-12 of the total norm within 1e-6 of its exact share
-        scale = (2.0**61) / gl.gnorm_sum if gl.gnorm_sum > 0 else 0.0
+        a_loc = self.local_share
+        scale = (1.0 - a_loc) * (2.0**61) / gl.gnorm_sum if gl.gnorm_sum > 0 else 0.0
         qn = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, gl.gnorm_q, self.state_q)) * scale))
+        if a_loc > 0:
+            # sum_j q_j <= 2^61 + 2n: the two parts hold (1 - a) and a of 2^61
+            lsum = _np(dr.block_sum(mi.Float64(self.w_iq), n, mode="evaluated")).astype(np.float64)
+            lscale = np.where(lsum > 0, a_loc * (2.0**61) / np.where(lsum > 0, lsum, 1.0), 0.0)
+            i_l = dr.arange(mi.UInt32, B * n) // n
+            wl = mi.Float64(dr.gather(mi.Float, self.w_iq, i_l * n + self.state_q))
+            qn += mi.UInt64(dr.ceil(wl * dr.gather(mi.Float64, mi.Float64(lscale), i_l)))
+            self.w_iq = None
         Pin = dr.block_prefix_sum(qn, n, exclusive=False)
         dr.eval(Pin)
         ncl_max = int(self.ncl.max())
@@ -1236,11 +1296,18 @@ def _shrink(col: mi.UInt32, wgt: mi.Float, r: int, c_alloc: int, c_max: int, s: 
     return col, wgt
 
 
+def _use_luminance(luminance: bool | None, local_rows: int) -> bool:
+    if luminance is None:
+        return DEFAULT_LUMINANCE and local_rows >= LUMINANCE_MIN_ROWS
+    return bool(luminance)
+
+
 def _run(R, rows: np.ndarray, assign, budget: int, seed: int, num_reps: int, batch_slices, nbins: int,
-         want_assign: bool, min_share: float = 0.0, sample: int = 0) -> PerSliceClusters:
+         want_assign: bool, min_share: float = 0.0, sample: int = 0,
+         local_share: float = 0.0, luminance: bool = False) -> PerSliceClusters:
     t0 = time.perf_counter()
     stats = _new_stats()
-    gl = _prepare_global(R, assign)
+    gl = _prepare_global(R, assign, luminance)
     stats["t_prepare"] = time.perf_counter() - t0
     nsl = rows.shape[0]
     c_alloc = max(1, min(max(int(budget), gl.rep_init), gl.n_pos))
@@ -1249,20 +1316,22 @@ def _run(R, rows: np.ndarray, assign, budget: int, seed: int, num_reps: int, bat
     sample = int(sample) if int(sample) > 0 else 2**31  # 0: search the cut on all columns
     if batch_slices is None:
         t1 = time.perf_counter()
-        batches, cache = _plan_batches(gl, rows, min_share, DEFAULT_BATCH_BYTES)
+        batches, pre = _plan_batches(gl, rows, min_share, DEFAULT_BATCH_BYTES)
         stats["t_plan"] = time.perf_counter() - t1
     else:
         if int(batch_slices) < 1:
             raise LightsliceError(f"refine_clusters: batch_slices must be >= 1, got {batch_slices!r}")
         bs = int(batch_slices)
         batches = [(a, min(nsl, a + bs)) for a in range(0, nsl, bs)]
-        cache = {}
+
+        def pre(a: int, b: int):
+            return None
     stats["t_setup"] += time.perf_counter() - t0
     num_cl = np.zeros(nsl, np.int64)
     assignment = np.zeros((nsl, gl.n), np.uint32) if want_assign else None
     for a, b in batches:
         batch = _Batch(gl, np.arange(a, b), nsl, rows[a:b], int(budget), seed, nbins, min_share, sample,
-                       stats, cache.pop((a, b), None))
+                       stats, pre(a, b), local_share)
         batch.refine()
         if want_assign:
             assignment[a:b] = batch.assignment()
@@ -1280,7 +1349,8 @@ def _run(R, rows: np.ndarray, assign, budget: int, seed: int, num_reps: int, bat
 def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, num_clusters_per_slice: int,
                     seed: int, batch_slices: int | None = None, num_reps: int = 1, nbins: int = DEFAULT_BINS,
                     min_local_share: float = DEFAULT_MIN_LOCAL_SHARE, cut_sample: int = DEFAULT_CUT_SAMPLE,
-                    return_assignment: bool = False) -> PerSliceClusters:
+                    return_assignment: bool = False, local_share: float = 0.0,
+                    luminance: bool | None = None) -> PerSliceClusters:
     """Per-Slice Cluster Refinement + Per-Slice Reconstruction representatives, all slices in lock step.
 
     Every slice i starts from the global clusters ``assign`` (C_k^{L_i} = C_k^R) and repeatedly splits
@@ -1291,7 +1361,9 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
     minimising cost(left) + cost(right); all projections equal -> half/half split.
 
     Then each cluster gets ``num_reps`` representatives j drawn with probability proportional to the
-    global norm ||R_j|| among all its columns, each with weight (sum_{p in C} ||R_p||) / ||R_j||.
+    global norm ||R_j|| among all its columns, each with weight (sum_{p in C} ||R_p||) / ||R_j||
+    (with ``local_share`` > 0: proportional to a mixture of the global and the local norm ||L_j^i||,
+    weight the inverse of that probability; see :meth:`_Batch.representatives`).
     Clusters whose columns all have ||R_j|| = 0 get none. A budget below the number of initial
     clusters leaves the initial clusters unchanged (clusters are never merged).
 
@@ -1315,6 +1387,10 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
         min_local_share: share of the local norm left unsplit per slice (0: only exact zeros).
         cut_sample: columns on which the cut of a large cluster is searched (0: all columns).
         return_assignment: also return the (r, n) per-slice cluster ids (small problems only).
+        local_share: share of the representatives' draw probability that follows the local norm
+            ||L_j^i|| instead of the global ||R_j|| (0: the paper's global norm).
+        luminance: cluster the luminance of L_i's columns (k+1 coordinates) rather than RGB (3(k+1));
+            None: ``DEFAULT_LUMINANCE`` when L_i has >= ``LUMINANCE_MIN_ROWS`` rows.
     """
     r, n = _shape_rn(R)
     num_reps = _check_common(num_reps, seed)
@@ -1331,8 +1407,11 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
     rows = np.concatenate([np.arange(r)[:, None], nb.astype(np.int64)], axis=1)
     if not 0.0 <= float(min_local_share) < 1.0:
         raise LightsliceError(f"refine_clusters: min_local_share must be in [0, 1), got {min_local_share!r}")
+    if not 0.0 <= float(local_share) < 1.0:
+        raise LightsliceError(f"refine_clusters: local_share must be in [0, 1), got {local_share!r}")
     return _run(R, rows, assign, int(num_clusters_per_slice), seed, num_reps, batch_slices, int(nbins),
-                return_assignment, float(min_local_share), int(cut_sample))
+                return_assignment, float(min_local_share), int(cut_sample), float(local_share),
+                _use_luminance(luminance, rows.shape[1]))
 
 
 def select_representatives_global(R: mi.TensorXf, assign: mi.UInt32, num_reps: int, seed: int

@@ -244,7 +244,11 @@ def test_unbiased_reconstruction(exact):
     tot = []
     per_slice = []
     for s in range(K):
-        est = sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s, **opts))
+        # RGB clustering: unbiasedness does not depend on the partition, and this synthetic matrix
+        # (a random hue per VPL) makes luminance clusters mix hues, whose heavier-tailed per-slice
+        # estimates need many more than 32 samples for a z-test (the draw itself is checked below)
+        est = sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s, luminance=False,
+                                                **opts))
         tot.append(est.sum())
         per_slice.append(np.bincount(sc.sid, weights=est.sum(1), minlength=sc.r))
     tot = np.array(tot)
@@ -254,6 +258,70 @@ def test_unbiased_reconstruction(exact):
     ex_ps = np.bincount(sc.sid, weights=sc.exact.sum(1), minlength=sc.r)
     z = (ps.mean(0) - ex_ps) / (ps.std(0, ddof=1) / np.sqrt(K) + 1e-12 * ex_ps.max())
     assert np.mean(np.abs(z) < 3.5) > 0.9  # per-slice means agree with the exact sums
+
+
+def test_local_share_weights_are_inverse_mixture_probabilities(scene):
+    # draw probability of j in cluster C of slice i: q_j / sum_C q with
+    # q = (1 - a) ||R_j|| / sum ||R|| + a ||L_j^i|| / sum ||L^i||; the weight is its inverse
+    a = 0.5
+    assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
+    res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=2, return_assignment=True,
+                             local_share=a)
+    plain = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=2, return_assignment=True)
+    np.testing.assert_array_equal(res.assignment, plain.assignment)  # only the draw changes
+    s, c = res.num_reps, res.c_max
+    col = res.rep_col.numpy().reshape(-1, c, s)
+    w = res.rep_weight.numpy().reshape(-1, c, s)
+    differs = 0
+    for i in range(scene.r):
+        # the local norms of the (default) luminance clustering
+        lum = scene.local(i).reshape(scene.n, -1, 3) @ np.array(CL.LUMINANCE)
+        lnorm = np.sqrt((lum**2).sum(1))
+        q = (1 - a) * scene.gnorm / scene.gnorm.sum() + a * lnorm / lnorm.sum()
+        lab = res.assignment[i]
+        Qc = np.bincount(lab, weights=q)
+        nc = res.num_clusters[i]
+        for k in range(nc):
+            j = col[i, k]
+            np.testing.assert_allclose(w[i, k] * q[j], Qc[lab[j[0]]], rtol=1e-4)
+        differs += int((col[i, :nc] != plain.rep_col.numpy().reshape(-1, c, s)[i, :nc]).any())
+    assert differs > 0
+
+
+@pytest.mark.parametrize("local_share", [0.0, 0.5])
+def test_representative_draw_frequencies(local_share):
+    # the default (luminance) refinement: within every cluster, 4000 draws hit each column with
+    # frequency q_j / sum_C q (q = global norm, mixed with the local norm when local_share > 0)
+    sc = Scene(m=600, n=500, seed=3, max_slice=40, rooms=3, cross=0.02)
+    assign, _ = CL.initial_clusters(sc.R, 12, seed=1)
+    S = 4000
+    res = CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100, num_reps=S, return_assignment=True,
+                             local_share=local_share)
+    col = res.rep_col.numpy().reshape(-1, res.c_max, S)
+    devs = []
+    for i in range(sc.r):
+        lum = sc.local(i).reshape(sc.n, -1, 3) @ np.array(CL.LUMINANCE)
+        lnorm = np.sqrt((lum**2).sum(1))
+        q = (1 - local_share) * sc.gnorm / sc.gnorm.sum() + local_share * lnorm / lnorm.sum()
+        lab = res.assignment[i]
+        for k in range(res.num_clusters[i]):
+            mem = np.nonzero(lab == lab[col[i, k, 0]])[0]
+            p = q[mem] / q[mem].sum()
+            f = np.bincount(np.searchsorted(mem, col[i, k]), minlength=len(mem)) / S
+            assert np.isin(col[i, k], mem).all()
+            devs.append(np.abs(f - p) / np.sqrt(p * (1 - p) / S + 1e-9))
+    devs = np.concatenate(devs)
+    assert len(devs) > 1000 and devs.max() < 6.5 and devs.mean() < 1.0
+
+
+def test_local_share_reconstruction_is_unbiased():
+    sc = Scene(m=600, n=500, seed=3, max_slice=40, rooms=3, cross=0.02)
+    assign, _ = CL.initial_clusters(sc.R, 12, seed=1)
+    K = 32
+    tot = np.array([sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s,
+                                                      local_share=0.7)).sum() for s in range(K)])
+    exact_tot = sc.exact.sum()
+    assert abs(tot.mean() - exact_tot) < 4 * tot.std(ddof=1) / np.sqrt(K) + 1e-6 * exact_tot
 
 
 def test_refinement_beats_global_clusters_at_equal_count(scene):
@@ -305,18 +373,23 @@ def test_select_representatives_global_weights(scene):
 
 
 def test_min_local_share_and_cut_sample_keep_invariants(scene):
+    # RGB clustering: the approximations are measured against the exact algorithm on the same
+    # coordinates (this matrix's random hue per VPL is a worst case for luminance clustering)
     assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
-    exact = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=0, cut_sample=0)
+    exact = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=0, cut_sample=0,
+                               luminance=False)
     res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=1e-2, cut_sample=16,
-                             return_assignment=True)
+                             return_assignment=True, luminance=False)
     assert res.stats["splittable_entries"] < exact.stats["splittable_entries"]
     # few columns stay splittable per slice here, so some slices run out of cost before the budget
     assert (res.num_clusters <= 80).all() and np.mean(res.num_clusters == 80) > 0.8
     check_weights(scene, res, res.assignment)
     e_exact = np.mean([scene.relerr(scene.reconstruct(CL.refine_clusters(
-        scene.R, scene.nb, assign, 80, seed=s, min_local_share=0, cut_sample=0))) for s in range(4)])
+        scene.R, scene.nb, assign, 80, seed=s, min_local_share=0, cut_sample=0, luminance=False)))
+        for s in range(4)])
     e_fast = np.mean([scene.relerr(scene.reconstruct(
-        CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=s, min_local_share=1e-2, cut_sample=16)))
+        CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=s, min_local_share=1e-2, cut_sample=16,
+                           luminance=False)))
         for s in range(4)])
     assert e_fast < 1.5 * e_exact
 
@@ -333,6 +406,8 @@ def test_refine_errors(scene):
         CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, num_reps=0)
     with pytest.raises(LightsliceError):
         CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, min_local_share=1.5)
+    with pytest.raises(LightsliceError, match="local_share"):
+        CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, local_share=1.0)
 
 
 def test_degenerate_inputs():
