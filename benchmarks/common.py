@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -32,6 +34,20 @@ def reference_version() -> str:
             h.update(path.name.encode())
             h.update(path.read_bytes())
     return h.hexdigest()[:12]
+
+
+def read_cached(path: Path) -> tuple[Any, dict[str, Any]] | None:
+    """A cached render: (image, meta) from ``path`` (an .npz of the image and a JSON meta), or None."""
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        return np.array(z["image"]), json.loads(str(z["meta"]))
+
+
+def write_cached(path: Path, image: Any, meta: dict[str, Any]) -> None:
+    """Store a render for :func:`read_cached`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, image=image, meta=json.dumps(meta))
 
 
 def shared_scenes() -> Path:

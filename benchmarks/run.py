@@ -51,7 +51,7 @@ import numpy as np
 
 import lightslice_mi  # noqa: F401  (variant, plugin registration; libLLVM: see benchmarks/__init__.py)
 from benchmarks import figures
-from benchmarks.common import RESULTS, machine, reference_version, shared_scenes
+from benchmarks.common import RESULTS, machine, read_cached, reference_version, shared_scenes, write_cached
 from benchmarks.common import md_table as _md_table
 from benchmarks.throughput import raw_ray_test
 from lightslice_mi import metrics
@@ -280,10 +280,9 @@ class Runner:
         props = dict(props)
         rec = Render(method, dict(props, **({"spp": spp} if method == "path" else {})), role)
         cache = self._cache_path(key, method, props, spp, res)
-        if self.resume and not warmup and keep is None and cache.is_file():
-            with np.load(cache, allow_pickle=False) as z:
-                rec.image = np.array(z["image"])
-                meta = json.loads(str(z["meta"]))
+        hit = read_cached(cache) if self.resume and not warmup and keep is None else None
+        if hit is not None:
+            rec.image, meta = hit
             rec.seconds, rec.stats, rec.cached = meta["seconds"], meta["stats"], True
             rec.cpu_seconds = meta.get("cpu_seconds")
         else:
@@ -303,10 +302,8 @@ class Runner:
                 rec.image = None
                 traceback.print_exc(limit=3, file=sys.stderr)
             if rec.ok and not warmup:
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                np.savez_compressed(cache, image=rec.image,
-                                    meta=json.dumps({"seconds": rec.seconds, "cpu_seconds": rec.cpu_seconds,
-                                                     "stats": rec.stats}))
+                write_cached(cache, rec.image, {"seconds": rec.seconds, "cpu_seconds": rec.cpu_seconds,
+                                                "stats": rec.stats})
         if rec.ok:
             if ref is not None:
                 rec.rel_error = metrics.avg_relative_error(rec.image, ref)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import time
 
 import lightslice_mi  # noqa: F401  (selects libLLVM before mitsuba loads drjit)
@@ -25,7 +24,15 @@ import lightslice_mi  # noqa: F401  (selects libLLVM before mitsuba loads drjit)
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.common import RESULTS, md_table, reference_version, shared_scenes, write_results  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    RESULTS,
+    md_table,
+    read_cached,
+    reference_version,
+    shared_scenes,
+    write_cached,
+    write_results,
+)
 from benchmarks.throughput import raw_ray_test  # noqa: E402
 from lightslice_mi import metrics  # noqa: E402
 from lightslice_mi.kernel import TransportMatrix  # noqa: E402
@@ -40,15 +47,14 @@ def reference(scene: mi.Scene, rel: str, res: tuple[int, int], spp: int,
     """The ``vpl`` image and its render time (seed 0), from the cache when the same sources rendered it."""
     ident = f"{rel}|{res[0]}x{res[1]}|{spp}|{nv}|{reference_version()}"
     cache = RESULTS / "cache" / "speedup" / f"vpl_{hashlib.sha1(ident.encode()).hexdigest()[:16]}.npz"
-    if cache.is_file():
-        with np.load(cache, allow_pickle=False) as z:
-            return z["image"], float(json.loads(str(z["meta"]))["seconds"]), True
+    hit = read_cached(cache)
+    if hit is not None:
+        return hit[0], float(hit[1]["seconds"]), True
     ref_int = mi.load_dict({"type": "vpl", "num_vpls": nv})
     t0 = time.perf_counter()
     ref = np.array(ref_int.render(scene, seed=0))[..., :3]
     secs = time.perf_counter() - t0
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(cache, image=ref, meta=json.dumps({"seconds": secs, "ident": ident}))
+    write_cached(cache, ref, {"seconds": secs, "ident": ident})
     return ref, secs, False
 
 

@@ -55,6 +55,7 @@ import mitsuba as mi
 import numpy as np
 
 from .errors import LightsliceError
+from .metrics import REC709
 from .slicing import segment_ids
 
 #: Number of bins along the projection line when searching the best cut of a split.
@@ -74,8 +75,6 @@ DEFAULT_BATCH_BYTES = 2_000_000_000
 #: direction, and nothing could be split).
 DEFAULT_LUMINANCE = True
 LUMINANCE_MIN_ROWS = 4
-#: Rec. 709 luminance weights.
-LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 
 @dataclass
@@ -134,6 +133,14 @@ def _f32(a) -> mi.Float:
 
 def _f64(a) -> mi.Float64:
     return mi.Float64(np.ascontiguousarray(a, dtype=np.float64))
+
+
+def _luminance(R_arr: mi.Float, base: mi.UInt32, active: mi.Bool | bool = True) -> mi.Float:
+    """Rec. 709 luminance of the RGB element of R stored at ``base`` (its red channel)."""
+    y = mi.Float(0.0)
+    for c in range(3):
+        y = dr.fma(dr.gather(mi.Float, R_arr, base + c, active), float(REC709[c]), y)
+    return y
 
 
 def _np(x) -> np.ndarray:
@@ -469,10 +476,7 @@ def _prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False) 
     base = (j * n + dr.gather(mi.UInt32, order, lane - j * n)) * 3
     n2q = mi.Float(0.0)
     if luminance:
-        y = mi.Float(0.0)
-        for ch in range(3):
-            y = dr.fma(dr.gather(mi.Float, R.array, base + ch), LUMINANCE[ch], y)
-        n2q = y * y
+        n2q = dr.square(_luminance(R.array, base))
     else:
         for ch in range(3):
             v = dr.gather(mi.Float, R.array, base + ch)
@@ -825,10 +829,8 @@ class _Batch:
             row = dr.gather(mi.UInt32, self.rl_dr, ce * nr + dc // ch)
             if ch == 3:
                 v = dr.gather(mi.Float, R_arr, (row * n + pe) * 3 + dc % 3, d < dim)
-            else:  # luminance of the RGB element
-                v = mi.Float(0.0)
-                for c in range(3):
-                    v = dr.fma(dr.gather(mi.Float, R_arr, (row * n + pe) * 3 + c, d < dim), LUMINANCE[c], v)
+            else:
+                v = _luminance(R_arr, (row * n + pe) * 3, d < dim)
             return dr.select(d == dim, we, dr.select(d < dim, v, 0.0))
 
         def pack(lo, hi):
