@@ -21,7 +21,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 #: Modules that neither the ``vpl`` reference nor Mitsuba's ``path`` runs: changing them keeps their
 #: cached images valid.
 NOT_IN_REFERENCE = {"clustering.py", "slicing.py", "lighttree.py", "pictures.py", "cli.py", "compare.py",
-                    "metrics.py", "imageio.py",
+                    "metrics.py", "imageio.py", "lobes.py",
                     "lightslice.py", "mrcs.py", "lightcuts.py"}
 
 

@@ -12,6 +12,7 @@ from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
 
 from lightslice_mi.clustering import PerSliceClusters, initial_clusters, refine_clusters
 from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.lobes import cone_candidates, cone_sums, in_cone, lobe_cones, mask_rows
 from lightslice_mi.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.slicing import (
     INVALID_SLICE,
@@ -54,6 +55,15 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        3.82 -> 1.74 %, veach-ajar 1.86 -> 0.94 %, sponza/envmap 3.13 -> 2.58 %, staircase2
        14.7 -> 12.4 % (a = 0.5: 2.01, 1.28, 2.39, 10.1 %), at no measurable cost in time.
 
+    Near-specular gather points (``lobes``, :mod:`~lightslice_mi.lobes`; not in the paper, whose
+    section 5 names glossy materials as LightSlice's limitation): where a gather point's BSDF has a
+    narrow lobe (e.g. staircase2's polished floor, roughness 0.01), the VPLs inside a cone K_i about
+    its mirror direction are summed exactly, and LightSlice estimates the rest of the row: R's rows
+    are masked by their gather point's cone after slice sampling, and a representative inside K_i
+    contributes nothing. Measured on staircase2 at 320x180, 4 spp, 100k VPLs: 9.27 -> 3.73 % average
+    relative error (the floor's pixels 19 -> 1.0 %) for about 104M exact elements (18 s); Lambertian
+    scenes have no cones and render exactly as without.
+
     .. pluginparameters::
 
      * - num_vpls, max_depth, clamp
@@ -83,6 +93,10 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        - |float|
        - Share of a representative's draw probability that follows its local norm ||L_j^i|| instead of
          the global ||R_j|| (0 = the paper's global norm; see step 5). In [0, 1). (Default: 0.8)
+     * - lobes
+       - |bool|
+       - Sum the VPLs inside near-specular lobes exactly (see above); false = the paper's pipeline.
+         (Default: true)
     """
 
     plugin_name = "lightslice"
@@ -96,6 +110,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         self.initial_fraction = read_prop(props, name, "initial_fraction", 0.3, float, 0.0, 1.0,
                                           min_inclusive=False)
         self.local_share = read_prop(props, name, "local_share", 0.8, float, 0.0, 1.0, max_inclusive=False)
+        self.lobes = read_prop(props, name, "lobes", True, bool)
         super().__init__(props)
         self.last_slices: Slices | None = None
         self.last_R: mi.TensorXf | None = None
@@ -105,7 +120,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def describe(self) -> str:
         return (f"columns = {self.columns}, max_slice_size = {self.max_slice_size}, "
                 f"neighbors = {self.neighbors}, initial_fraction = {self.initial_fraction}, "
-                f"local_share = {self.local_share}")
+                f"local_share = {self.local_share}, lobes = {self.lobes}")
 
     # ---------------------------------------------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
@@ -136,6 +151,18 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         R = A.rows_tensor(reps, stage="slice sampling")
         times["slice_sampling"] = time.perf_counter() - t0
 
+        # 4b. Near-specular lobes: R's rows without the VPLs in their gather point's lobe cone K_i.
+        t0 = time.perf_counter()
+        cones = lobe_cones(gp) if self.lobes else None
+        lobe_pairs = masked = 0
+        if cones is not None and cones.count > 0:
+            sid_np = np.asarray(slices.slice_id).astype(np.int64)
+            c_start, cand = cone_candidates(A, cones, sid_np, r)
+            R, masked = mask_rows(A, cones, R, np.asarray(reps).astype(np.int64), c_start, cand)
+        else:
+            cones = None
+        times["lobe_setup"] = time.perf_counter() - t0
+
         # 3. Initial (global) light clustering of the columns of R.
         t0 = time.perf_counter()
         n_init = max(1, int(round(self.initial_fraction * self.columns)))
@@ -163,11 +190,19 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             t = i % dr.opaque(mi.UInt32, s)
             slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, s) + t
             w = dr.gather(mi.Float, rep_w, slot, ok)
-            return dr.gather(mi.UInt32, rep_col, slot, ok), w, ok & (w > 0)
+            j = dr.gather(mi.UInt32, rep_col, slot, ok)
+            if cones is not None:
+                # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
+                ok &= ~in_cone(A, cones, i, j, ok)
+            return j, w, ok & (w > 0)
 
         estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
         times["reconstruction"] = time.perf_counter() - t0
+        if cones is not None:
+            t0 = time.perf_counter()
+            lobe_pairs = cone_sums(A, cones, sid_np, c_start, cand, estimate)
+            times["lobes"] = time.perf_counter() - t0
 
         # Shadow rays actually traced: R's rows plus each slice's rows x its clusters.
         recon_rays = int(np.sum(slices.sizes.astype(np.int64) * clusters.num_clusters.astype(np.int64)))
@@ -175,7 +210,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             slices=r, rows=r, columns=self.columns, global_clusters=int(n_global),
             avg_clusters_per_slice=float(np.mean(clusters.num_clusters)) if r else 0.0,
             max_slice_size=max_size, neighbors=k, initial_fraction=self.initial_fraction,
-            shadow_rays=int(r) * A.n + recon_rays, slice_sampling_rays=int(r) * A.n,
+            lobe_gather_points=cones.count if cones is not None else 0,
+            lobe_elements=lobe_pairs, lobe_masked=masked,
+            shadow_rays=int(r) * A.n + recon_rays + lobe_pairs, slice_sampling_rays=int(r) * A.n,
             reconstruction_rays=recon_rays, clustering=clusters.stats, times=times,
         )
         self.last_slices = slices

@@ -1,0 +1,249 @@
+"""Stage 4b: near-specular lobes of gather points, summed exactly.
+
+LightSlice shares each cluster's representatives between all gather points of a slice, which works
+when a slice's rows are alike (paper, section 5: it is a limitation on glossy materials). Near a
+near-specular gather point i (e.g. a polished floor, roughness 0.01) the row A(i, :) is a smooth part
+plus a narrow peak: the VPLs inside its reflection lobe, a different few hundred for every pixel. No
+slice-wide representative can follow that peak, so the row sum is split along a cone K_i about the
+mirror direction r_i:
+
+    I(i) = sum_{j in K_i} A(i, j)  +  sum_{j not in K_i} A(i, j)
+
+The first sum is evaluated exactly (one shadow ray per VPL in the cone); the second is LightSlice's
+estimate of the masked matrix A(i, j) [j not in K_i], whose rows are smooth again: the reduced matrix R
+is masked the same way (so the peaks of the sampled rows no longer steer clustering and the local
+norms), and a representative inside K_i contributes nothing. Both parts are unbiased, so the sum is.
+
+1. :func:`lobe_cones` probes every non-Lambertian gather point's BSDF (Mitsuba BSDFs are black
+   boxes) at the mirror direction, at the normal and on rings of angles ``LOBE_ANGLES`` around r_i.
+   A cone is kept where the peak exceeds the smooth level by ``PEAK_GAIN`` and the excess falls to
+   ``LOBE_TAIL`` x the smooth level within the largest ring angle; its half-angle is the first ring
+   where it has.
+   Wider lobes (roughness ~0.1 and up) cover too many VPLs to sum and are left to the clusters.
+2. :func:`cone_candidates` bounds, per slice, the cones of its gather points (apex sphere, axis cone,
+   widest half-angle) and keeps the VPLs that may fall in one of them: O(r n) cheap tests.
+3. :func:`cone_pairs` tests each cone gather point against its slice's candidates and compresses the
+   hits into (gather point, VPL) pairs; :func:`cone_sums` evaluates them, :func:`mask_rows` zeroes
+   them in R.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .gather import GatherPoints
+from .kernel import TransportMatrix
+from .lighttree import luminance
+from .vpl import VPLKind
+
+#: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
+LOBE_ANGLES = (0.02, 0.04, 0.06, 0.09, 0.13)
+#: A lobe is "near-specular" if its peak exceeds the smooth level by this factor.
+PEAK_GAIN = 4.0
+#: The cone ends at the first ring where the lobe's excess is at most this many times the smooth level.
+#: Measured on staircase2 (320x180, 4 spp, 100k VPLs; average relative error against ``vpl``): 1 or
+#: 3 -> 6.4 %, 8 -> 3.7 %, 20 -> 4.0 %, for about the same number of cone elements (most floor cones
+#: end at the widest ring either way; 8 adds the metal and the grazing highlights).
+LOBE_TAIL = 8.0
+#: Angle of the probes that measure the smooth level (with the normal).
+SMOOTH_ANGLE = 0.6
+#: cos of "no cone" (above any dot product).
+NO_CONE = 2.0
+#: Lanes per chunk of gather point x candidate tests.
+CHUNK = 1 << 22
+
+
+@dataclass
+class LobeCones:
+    """Per gather point: the cone K_i of its near-specular lobe (``cos`` = NO_CONE where there is none).
+
+    Attributes:
+        axis: world-space mirror direction r_i.
+        cos: cos of the cone's half-angle.
+        count: number of gather points with a cone.
+    """
+
+    axis: mi.Vector3f
+    cos: mi.Float
+    count: int
+
+
+def lobe_cones(gp: GatherPoints) -> LobeCones:
+    """Probe each gather point's BSDF for a near-specular lobe around its mirror direction."""
+    active = gp.valid & ~gp.lambert
+    si = gp.si
+    ctx = mi.BSDFContext()
+    wi = si.wi
+    r = mi.Vector3f(-wi.x, -wi.y, wi.z)
+    up = mi.Vector3f(0.0, 0.0, 1.0)
+    c = dr.cross(r, up)
+    t1 = dr.select(dr.squared_norm(c) > 1e-8, dr.normalize(c), mi.Vector3f(1.0, 0.0, 0.0))
+    t2 = dr.normalize(dr.cross(r, t1))
+
+    def f(d: mi.Vector3f) -> mi.Float:
+        return luminance(gp.bsdf.eval(ctx, si, d, active))
+
+    def ring(a: float) -> list[mi.Vector3f]:
+        ca, sa = np.cos(a), np.sin(a)
+        return [r * ca + t * (s * sa) for t in (t1, t2) for s in (1.0, -1.0)]
+
+    peak = f(r)
+    # t1 is horizontal, so these probes stay above the surface: the smooth (diffuse) level
+    s1, s2 = (f(d) for d in ring(SMOOTH_ANGLE)[:2])
+    smooth = dr.minimum(f(up), dr.minimum(s1, s2))
+    excess = peak - smooth
+    narrow = active & (excess > PEAK_GAIN * smooth) & (excess > 0.0)
+    cos_c = mi.Float(NO_CONE)
+    found = mi.Bool(False)
+    for a in LOBE_ANGLES:
+        p1, p2, p3, p4 = (f(d) for d in ring(a))
+        g = dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4)) - smooth
+        inside = narrow & ~found & (g <= dr.maximum(LOBE_TAIL * smooth, 1e-3 * excess))
+        cos_c = dr.select(inside, float(np.cos(a)), cos_c)
+        found |= inside
+    axis = si.to_world(r)
+    dr.eval(axis, cos_c)
+    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
+
+
+def in_cone(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
+            active: mi.Bool | bool = True) -> mi.Bool:
+    """Whether VPL j lies in K_i: its direction (as in A's element) within gather point i's cone."""
+    vp = A.vpls
+    x = dr.gather(mi.Point3f, A.gp.si.p, i, active)
+    axis = dr.gather(mi.Vector3f, cones.axis, i, active)
+    cos_c = dr.gather(mi.Float, cones.cos, i, active)
+    p = dr.gather(mi.Point3f, vp.p, j, active)
+    nv = dr.gather(mi.Vector3f, vp.n, j, active)
+    is_dir = dr.gather(mi.UInt32, vp.kind, j, active) == VPLKind.DIRECTIONAL
+    d = p - x
+    w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dr.squared_norm(d), 1e-30)))
+    return mi.Bool(active) & (dr.dot(w, axis) >= cos_c)
+
+
+def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
+                    num_slices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per slice, the VPLs that can lie in the cone of one of its gather points (a superset).
+
+    A slice's cones are bounded by the sphere (centre c, radius rho) of their apexes, the cone
+    (axis a, half-angle beta) of their axes and their widest half-angle theta: a VPL at y can be in
+    one of them only if angle(y - c, a) <= beta + theta + asin(rho / |y - c|) (or |y - c| <= rho);
+    a directional VPL only if angle(its direction, a) <= beta + theta.
+
+    Returns ``(start, cand)``: slice s's candidates are ``cand[start[s]:start[s+1]]`` (CSR).
+    """
+    cosc = np.asarray(cones.cos, np.float64)
+    has = (cosc < 1.5) & (slice_id < num_slices)
+    start = np.zeros(num_slices + 1, np.int64)
+    if not has.any() or A.n == 0:
+        return start, np.zeros(0, np.uint32)
+    x = np.asarray(A.gp.si.p, np.float64).T[has]
+    ax = np.asarray(cones.axis, np.float64).T[has]
+    th = np.arccos(np.clip(cosc[has], -1.0, 1.0))
+    sid = slice_id[has].astype(np.int64)
+    cnt = np.bincount(sid, minlength=num_slices).astype(np.float64)
+    occupied = np.nonzero(cnt)[0]
+    centre = np.stack([np.bincount(sid, x[:, k], num_slices) for k in range(3)], 1)
+    centre /= np.maximum(cnt, 1)[:, None]
+    rho = np.zeros(num_slices)
+    np.maximum.at(rho, sid, np.linalg.norm(x - centre[sid], axis=1))
+    a = np.stack([np.bincount(sid, ax[:, k], num_slices) for k in range(3)], 1)
+    a /= np.maximum(np.linalg.norm(a, axis=1), 1e-12)[:, None]
+    beta = np.zeros(num_slices)
+    np.maximum.at(beta, sid, np.arccos(np.clip(np.sum(ax * a[sid], 1), -1.0, 1.0)))
+    theta = np.zeros(num_slices)
+    np.maximum.at(theta, sid, th)
+
+    vp = A.vpls
+    y = np.asarray(vp.p, np.float64).T
+    nv = np.asarray(vp.n, np.float64).T
+    is_dir = np.asarray(vp.kind) == VPLKind.DIRECTIONAL
+    lists = [np.zeros(0, np.uint32)] * num_slices
+    for s in occupied:
+        d = np.where(is_dir[:, None], nv, y - centre[s])
+        dist = np.linalg.norm(d, axis=1)
+        cosang = (d @ a[s]) / np.maximum(dist, 1e-30)
+        spread = np.where(is_dir, 0.0,
+                          np.arcsin(np.clip(rho[s] / np.maximum(dist, 1e-30), 0.0, 1.0)))
+        lim = beta[s] + theta[s] + spread
+        ok = (np.arccos(np.clip(cosang, -1.0, 1.0)) <= lim + 1e-4) | (lim >= np.pi) \
+            | (~is_dir & (dist <= rho[s] * (1 + 1e-6) + 1e-6))
+        lists[s] = np.nonzero(ok)[0].astype(np.uint32)
+    start[1:] = np.cumsum([len(v) for v in lists])
+    return start, np.concatenate(lists).astype(np.uint32)
+
+
+def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: np.ndarray,
+               start: np.ndarray, cand: np.ndarray) -> Iterator[tuple[mi.UInt32, mi.UInt32, mi.UInt32]]:
+    """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
+
+    Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
+    candidates of its slice in lanes of at most ``CHUNK``; hits are compressed.
+    """
+    if len(gids) == 0 or len(cand) == 0:
+        return
+    ncand = (start[gslice + 1] - start[gslice]).astype(np.int64)
+    off = np.concatenate([[0], np.cumsum(ncand)])
+    total = int(off[-1])
+    if total >= 2**32:
+        raise ValueError("lobes: too many cone tests for 32-bit indexing")
+    off_d = mi.UInt32(off.astype(np.uint32))
+    gid_d = mi.UInt32(gids.astype(np.uint32))
+    cstart_d = mi.UInt32(start[gslice].astype(np.uint32))
+    cand_d = mi.UInt32(cand)
+    last = len(gids) - 1
+    for l0 in range(0, total, CHUNK):
+        lane = dr.arange(mi.UInt32, min(CHUNK, total - l0)) + dr.opaque(mi.UInt32, l0)
+        g = mi.UInt32(dr.binary_search(
+            0, last, lambda k, lane=lane: dr.gather(mi.UInt32, off_d, k + 1) <= lane))
+        c = lane - dr.gather(mi.UInt32, off_d, g)
+        j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
+        i = dr.gather(mi.UInt32, gid_d, g)
+        hit = in_cone(A, cones, i, j)
+        dr.schedule(hit, g, i, j)
+        idx = dr.compress(hit)
+        if dr.width(idx) == 0:
+            continue
+        g, i, j = (dr.gather(mi.UInt32, v, idx) for v in (g, i, j))
+        dr.eval(g, i, j)
+        yield g, i, j
+
+
+def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start: np.ndarray,
+              cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes") -> int:
+    """Add sum_{j in K_i} A(i, j) to ``out[i]`` for every gather point with a cone; returns the pair count."""
+    cosc = np.asarray(cones.cos)
+    gids = np.nonzero((cosc < 1.5) & (slice_id < len(start) - 1))[0]
+    pairs = 0
+    t0 = time.perf_counter()
+    for _, i, j in cone_pairs(A, cones, gids, slice_id[gids].astype(np.int64), start, cand):
+        dr.scatter_reduce(dr.ReduceOp.Add, out, A.element(i, j), i)
+        dr.eval(out)
+        pairs += dr.width(i)
+    dr.sync_thread()
+    A.stats.add(stage, pairs, time.perf_counter() - t0)
+    return pairs
+
+
+def mask_rows(A: TransportMatrix, cones: LobeCones, R: mi.TensorXf, reps: np.ndarray,
+              start: np.ndarray, cand: np.ndarray) -> tuple[mi.TensorXf, int]:
+    """R with R(s, j) = 0 where VPL j lies in the cone of slice s's sampled gather point reps[s],
+    and the number of entries zeroed."""
+    cosc = np.asarray(cones.cos)
+    rows = np.nonzero(cosc[reps] < 1.5)[0]
+    n, ch = A.n, R.shape[2]
+    flat = R.array
+    zeroed = 0
+    for g, _, j in cone_pairs(A, cones, reps[rows], rows.astype(np.int64), start, cand):
+        row = dr.gather(mi.UInt32, mi.UInt32(rows.astype(np.uint32)), g)
+        for c in range(ch):
+            dr.scatter(flat, 0.0, (row * n + j) * ch + c)
+        dr.eval(flat)
+        zeroed += dr.width(g)
+    return mi.TensorXf(flat, shape=R.shape), zeroed

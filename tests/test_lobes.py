@@ -1,0 +1,62 @@
+"""Near-specular lobes summed exactly (lightslice_mi.lobes): the split of the row sums is exact and
+lowers LightSlice's error on a glossy scene."""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+from conftest import load, render
+
+from lightslice_mi import metrics
+from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.lobes import cone_candidates, cone_sums, in_cone, lobe_cones
+
+STAIRCASE = "staircase2/scene.xml"
+
+
+def _matrix(scene, nv: int):
+    _, integ = render(scene, {"type": "lightslice", "num_vpls": nv, "columns": 50})
+    A = TransportMatrix(scene, integ.last_gather, integ.last_vpls, integ.clamp, integ.max_depth)
+    sid = np.asarray(integ.last_slices.slice_id).astype(np.int64)
+    return A, sid, integ.last_slices.count
+
+
+def test_lobe_split_is_exact():
+    # I(i) = sum_{j in K_i} A(i, j) + sum_{j not in K_i} A(i, j): the per-slice candidate lists must
+    # hold every VPL of every cone, or the first sum comes out short.
+    A, sid, r = _matrix(load(STAIRCASE, 48, 27, 1), 3000)
+    cones = lobe_cones(A.gp)
+    assert cones.count > 0.1 * A.m  # the polished floor
+    start, cand = cone_candidates(A, cones, sid, r)
+    lobe = dr.zeros(mi.Spectrum, A.m)
+    pairs = cone_sums(A, cones, sid, start, cand, lobe)
+    n = A.n
+
+    def outside(i, k):
+        return k, mi.Float(1.0), (k < n) & ~in_cone(A, cones, i, k, k < n)
+
+    rest = A.accumulate(n, outside)
+    exact = np.asarray(A.row_sums())
+    np.testing.assert_allclose(np.asarray(lobe + rest), exact, rtol=2e-4, atol=1e-7)
+    # the same pairs as the brute-force test over all VPLs
+    idx = dr.arange(mi.UInt32, A.m * n)
+    assert pairs == int(dr.count(in_cone(A, cones, idx // n, idx % n))[0]) > 0
+    assert float(np.asarray(lobe).sum()) > 0.0
+
+
+def test_no_lobes_on_lambertian(cbox_path):
+    _, integ = render(load(cbox_path, 24, 24, 1), {"type": "lightslice", "num_vpls": 500, "columns": 40})
+    assert integ.last_stats["lobe_gather_points"] == 0 and integ.last_stats["lobe_elements"] == 0
+
+
+def test_lobes_lower_glossy_error():
+    scene = load(STAIRCASE, 128, 72, 2, max_depth=8)
+    ref, _ = render(scene, {"type": "vpl", "num_vpls": 20000}, seed=0)
+    errs = {}
+    for lobes in (True, False):
+        img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000, "lobes": lobes}, seed=0)
+        errs[lobes] = metrics.avg_relative_error(img, ref)
+        assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
+    # measured 3.44 % with lobes, 7.55 % without
+    assert errs[True] <= 0.05 and errs[True] < 0.6 * errs[False], errs
