@@ -12,7 +12,15 @@ from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
 
 from lightslice_mi.clustering import PerSliceClusters, initial_clusters, refine_clusters
 from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.lobes import cone_candidates, cone_sums, in_cone, lobe_cones, mask_rows
+from lightslice_mi.lobes import (
+    cone_candidates,
+    cone_sums,
+    extra_representatives,
+    glossy_without_cone,
+    in_cone,
+    lobe_cones,
+    mask_rows,
+)
 from lightslice_mi.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.slicing import (
     INVALID_SLICE,
@@ -60,9 +68,13 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     narrow lobe (e.g. staircase2's polished floor, roughness 0.01), the VPLs inside a cone K_i about
     its mirror direction are summed exactly, and LightSlice estimates the rest of the row: R's rows
     are masked by their gather point's cone after slice sampling, and a representative inside K_i
-    contributes nothing. Measured on staircase2 at 320x180, 4 spp, 100k VPLs: 9.27 -> 3.73 % average
-    relative error (the floor's pixels 19 -> 1.0 %) for about 104M exact elements (18 s); Lambertian
-    scenes have no cones and render exactly as without.
+    contributes nothing. Glossy gather points whose lobe is too wide for a cone (staircase2's wood
+    and metal, roughness 0.1) average ``glossy_samples`` = K independent representatives per cluster
+    instead of one (K times fewer variance there, K - 1 extra shadow rays per cluster). Measured on
+    staircase2 at 320x180, 4 spp, 100k VPLs (average relative error against ``vpl``): 9.27 % without
+    either; lobes: 3.73 % (the floor's pixels 19 -> 1.0 %) for about 104M exact elements (16-19 s);
+    + K = 2 / 4 / 8: 3.41 / 3.16 / 3.05 % for 1.5 / 3.8 / 9.1 s more. Lambertian scenes have neither
+    and render exactly as without.
 
     .. pluginparameters::
 
@@ -97,6 +109,10 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        - |bool|
        - Sum the VPLs inside near-specular lobes exactly (see above); false = the paper's pipeline.
          (Default: true)
+     * - glossy_samples
+       - |int|
+       - Representatives per cluster averaged by glossy gather points without a lobe cone (see
+         above); 1 = one, as in the paper. In [1, 64]. (Default: 4)
     """
 
     plugin_name = "lightslice"
@@ -111,6 +127,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
                                           min_inclusive=False)
         self.local_share = read_prop(props, name, "local_share", 0.8, float, 0.0, 1.0, max_inclusive=False)
         self.lobes = read_prop(props, name, "lobes", True, bool)
+        self.glossy_samples = read_prop(props, name, "glossy_samples", 4, int, 1, 64)
         super().__init__(props)
         self.last_slices: Slices | None = None
         self.last_R: mi.TensorXf | None = None
@@ -120,7 +137,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def describe(self) -> str:
         return (f"columns = {self.columns}, max_slice_size = {self.max_slice_size}, "
                 f"neighbors = {self.neighbors}, initial_fraction = {self.initial_fraction}, "
-                f"local_share = {self.local_share}, lobes = {self.lobes}")
+                f"local_share = {self.local_share}, lobes = {self.lobes}, "
+                f"glossy_samples = {self.glossy_samples}")
 
     # ---------------------------------------------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
@@ -173,14 +191,21 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         t0 = time.perf_counter()
         k = min(self.neighbors, max(r - 1, 0))
         nb = neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
-        clusters = refine_clusters(R, nb, assign, self.columns, seed, num_reps=gp.spp,
+        # glossy gather points without a lobe cone average K = glossy_samples representatives per cluster
+        glossy = glossy_without_cone(gp, cones)
+        K = self.glossy_samples if len(glossy) else 1
+        extra = mi.Bool(False)
+        if K > 1:
+            extra = dr.zeros(mi.Bool, gp.m)
+            dr.scatter(extra, True, mi.UInt32(glossy.astype(np.uint32)))
+        clusters = refine_clusters(R, nb, assign, self.columns, seed, num_reps=gp.spp * K,
                                    local_share=self.local_share)
         times["refinement"] = time.perf_counter() - t0
 
         # 5. Per-slice reconstruction: gather point i (sample t = i mod s) of slice S uses the t-th
         # representative of each of S's clusters; only S's rows of those columns are traced.
         t0 = time.perf_counter()
-        c_max, s = clusters.c_max, clusters.num_reps
+        c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
         slice_id = slices.slice_id
         rep_col, rep_w = clusters.rep_col, clusters.rep_weight
 
@@ -188,8 +213,10 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             sl = dr.gather(mi.UInt32, slice_id, i)
             ok = sl != INVALID_SLICE
             t = i % dr.opaque(mi.UInt32, s)
-            slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, s) + t
+            slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
             w = dr.gather(mi.Float, rep_w, slot, ok)
+            if K > 1:
+                w = dr.select(dr.gather(mi.Bool, extra, i), w * (1.0 / K), w)
             j = dr.gather(mi.UInt32, rep_col, slot, ok)
             if cones is not None:
                 # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
@@ -203,16 +230,30 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             t0 = time.perf_counter()
             lobe_pairs = cone_sums(A, cones, sid_np, c_start, cand, estimate)
             times["lobes"] = time.perf_counter() - t0
+        extra_pairs = 0
+        if K > 1 and c_max > 0:
+            t0 = time.perf_counter()
+            extra_pairs = extra_representatives(A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate,
+                                                INVALID_SLICE)
+            times["glossy_samples"] = time.perf_counter() - t0
 
         # Shadow rays actually traced: R's rows plus each slice's rows x its clusters.
         recon_rays = int(np.sum(slices.sizes.astype(np.int64) * clusters.num_clusters.astype(np.int64)))
+        extra_rays = 0
+        if extra_pairs:
+            gsl = np.asarray(slice_id)[glossy].astype(np.int64)
+            gsl = gsl[gsl < r]
+            extra_rays = int((K - 1) * clusters.num_clusters.astype(np.int64)[gsl].sum())
         stats.update(
             slices=r, rows=r, columns=self.columns, global_clusters=int(n_global),
             avg_clusters_per_slice=float(np.mean(clusters.num_clusters)) if r else 0.0,
             max_slice_size=max_size, neighbors=k, initial_fraction=self.initial_fraction,
             lobe_gather_points=cones.count if cones is not None else 0,
             lobe_elements=lobe_pairs, lobe_masked=masked,
-            shadow_rays=int(r) * A.n + recon_rays + lobe_pairs, slice_sampling_rays=int(r) * A.n,
+            glossy_gather_points=int(len(glossy)) if K > 1 else 0, glossy_samples=K,
+            glossy_sample_rays=extra_rays,
+            shadow_rays=int(r) * A.n + recon_rays + lobe_pairs + extra_rays,
+            slice_sampling_rays=int(r) * A.n,
             reconstruction_rays=recon_rays, clustering=clusters.stats, times=times,
         )
         self.last_slices = slices

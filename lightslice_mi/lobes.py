@@ -247,3 +247,56 @@ def mask_rows(A: TransportMatrix, cones: LobeCones, R: mi.TensorXf, reps: np.nda
         dr.eval(flat)
         zeroed += dr.width(g)
     return mi.TensorXf(flat, shape=R.shape), zeroed
+
+
+def glossy_without_cone(gp: GatherPoints, cones: LobeCones | None) -> np.ndarray:
+    """Indices of the gather points whose BSDF is not Lambertian and that have no lobe cone."""
+    glossy = np.asarray(gp.valid & ~gp.lambert)
+    if cones is not None:
+        glossy &= np.asarray(cones.cos) >= 1.5
+    return np.nonzero(glossy)[0]
+
+
+def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col: mi.UInt32,
+                          rep_w: mi.Float, c_max: int, s: int, K: int, out: mi.Spectrum,
+                          invalid_slice: int, stage: str = "glossy samples") -> int:
+    """Add representatives 1..K-1 of every cluster to the gather points ``gids``, each weighted 1/K.
+
+    Sample t of a gather point uses representatives t + s q, q = 0..K-1, of the K s drawn per cluster
+    (the reconstruction adds q = 0 with weight 1/K): K independent draws, K times fewer variance, for
+    the glossy gather points whose rows a slice-wide representative follows worst. Returns the number
+    of (gather point, representative) pairs evaluated.
+    """
+    per = c_max * (K - 1)
+    if len(gids) == 0 or per == 0:
+        return 0
+    S = s * K
+    rows = max(1, CHUNK // per)
+    gid_d = mi.UInt32(gids.astype(np.uint32))
+    done = 0
+    t0 = time.perf_counter()
+    for g0 in range(0, len(gids), rows):
+        cur = min(rows, len(gids) - g0)
+        lane = dr.arange(mi.UInt32, cur * per)
+        g = lane // dr.opaque(mi.UInt32, per)
+        rem = lane - g * dr.opaque(mi.UInt32, per)
+        kk = rem // dr.opaque(mi.UInt32, K - 1)
+        q = rem - kk * dr.opaque(mi.UInt32, K - 1) + 1
+        i = dr.gather(mi.UInt32, gid_d, g + dr.opaque(mi.UInt32, g0))
+        sl = dr.gather(mi.UInt32, slice_id, i)
+        ok = sl != invalid_slice
+        t = i % dr.opaque(mi.UInt32, s)
+        slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) \
+            + t + dr.opaque(mi.UInt32, s) * q
+        w = dr.gather(mi.Float, rep_w, slot, ok) * (1.0 / K)
+        j = dr.gather(mi.UInt32, rep_col, slot, ok)
+        ok &= w > 0
+        value = A.element(i, j, ok) * w
+        summed = dr.block_reduce(dr.ReduceOp.Add, value, per, mode="symbolic") if per > 1 else value
+        target = dr.gather(mi.UInt32, gid_d, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))
+        dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
+        dr.eval(out)
+        done += cur * per
+    dr.sync_thread()
+    A.stats.add(stage, done, time.perf_counter() - t0)
+    return done

@@ -60,3 +60,20 @@ def test_lobes_lower_glossy_error():
         assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
     # measured 3.44 % with lobes, 7.55 % without
     assert errs[True] <= 0.05 and errs[True] < 0.6 * errs[False], errs
+
+
+def test_near_full_budget_glossy_is_close_to_reference():
+    # One column short of n on a glossy scene: the cone sums, the masked R and the K representatives
+    # of the glossy gather points (their slots and 1/K weights) together stay unbiased and beat the
+    # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster; measured
+    # 2.1 % with lobes and K = 3, 3.0 % without either.)
+    scene = load(STAIRCASE, 32, 18, 2, max_depth=8)
+    common = {"num_vpls": 800, "max_depth": 8, "columns": 799, "max_slice_size": 16}
+    ref, _ = render(scene, {"type": "vpl", "num_vpls": 800, "max_depth": 8}, seed=3)
+    img, integ = render(scene, {"type": "lightslice", "glossy_samples": 3, **common}, seed=3)
+    st = integ.last_stats
+    assert st["glossy_gather_points"] > 0 and st["glossy_sample_rays"] > 0 and st["lobe_gather_points"] > 0
+    paper, _ = render(scene, {"type": "lightslice", "glossy_samples": 1, "lobes": False, **common}, seed=3)
+    err, err_paper = metrics.avg_relative_error(img, ref), metrics.avg_relative_error(paper, ref)
+    assert err < 0.025 and err < err_paper, (err, err_paper)
+    assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.01
