@@ -7,8 +7,8 @@ Per scene: the ``vpl`` reference and LightSlice at its defaults render the same 
 the sources it runs (everything but the LightSlice-only stages), so LightSlice can be re-measured
 without re-rendering the reference; ``--refs-only`` renders just the references. Reported: both times,
 the speedup, LightSlice's average relative error, its stage times, and the share of its time spent in
-ray tracing, estimated two ways: the time of its ray-tracing stages (slice sampling, reconstruction and
-the exact sums over near-specular lobes, :mod:`lightslice_mi.lobes`)
+ray tracing, estimated two ways: the time of its ray-tracing stages (slice sampling, reconstruction, the
+exact sums over near-specular lobes and the extra glossy samples, :mod:`lightslice_mi.lobes`)
 over the total, and its shadow-ray count divided by the raw
 ``scene.ray_test`` throughput measured on the same gather points and VPLs.
 """
@@ -78,7 +78,7 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
     rows = min(A.m, max(1, (1 << 25) // A.n))
     rays, secs = raw_ray_test(A, rows)
     raw_rate = rays / secs
-    tracing = tm["slice_sampling"] + tm["reconstruction"] + tm.get("lobes", 0.0)
+    tracing = tm["slice_sampling"] + tm["reconstruction"] + tm.get("lobes", 0.0) + tm.get("glossy_samples", 0.0)
     row = {
         "scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": st["vpls"],
         "slices": st["slices"], "columns": st["columns"], "rays_per_pixel": st["rays_per_pixel"],
@@ -89,6 +89,7 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
         "refinement_s": tm["refinement"], "reconstruction_s": tm["reconstruction"],
         "lobes_s": tm.get("lobes", 0.0), "lobe_setup_s": tm.get("lobe_setup", 0.0),
         "lobe_gather_points": st.get("lobe_gather_points", 0), "lobe_elements": st.get("lobe_elements", 0),
+        "glossy_samples_s": tm.get("glossy_samples", 0.0), "glossy_sample_rays": st.get("glossy_sample_rays", 0),
         "tracing_share_stages": tracing / t_ls,
         "raw_Mrays_s": raw_rate / 1e6, "tracing_share_raw": st["shadow_rays"] / raw_rate / t_ls,
     }
@@ -126,7 +127,8 @@ def main(argv: list[str] | None = None) -> None:
             ("initial_clustering_s", "init. clustering (s)"), ("refinement_s", "refinement (s)"),
             ("reconstruction_s", "reconstruction (s)"), ("lobe_setup_s", "lobe setup (s)"),
             ("lobes_s", "lobe sums (s)"), ("lobe_gather_points", "lobe gather points"),
-            ("lobe_elements", "lobe elements"),
+            ("lobe_elements", "lobe elements"), ("glossy_samples_s", "glossy samples (s)"),
+            ("glossy_sample_rays", "glossy sample rays"),
             ("tracing_share_stages", "ray-tracing share (stages)"),
             ("tracing_share_raw", "ray-tracing share (raw ray_test)")]
     table = md_table(rows, cols)
