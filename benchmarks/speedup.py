@@ -78,7 +78,8 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
     rows = min(A.m, max(1, (1 << 25) // A.n))
     rays, secs = raw_ray_test(A, rows)
     raw_rate = rays / secs
-    tracing = tm["slice_sampling"] + tm["reconstruction"] + tm.get("lobes", 0.0) + tm.get("glossy_samples", 0.0)
+    tracing = (tm["slice_sampling"] + tm["reconstruction"] + tm.get("lobes", 0.0)
+               + tm.get("glossy_samples", 0.0))
     row = {
         "scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": st["vpls"],
         "slices": st["slices"], "columns": st["columns"], "rays_per_pixel": st["rays_per_pixel"],
@@ -88,8 +89,9 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
         "slice_sampling_s": tm["slice_sampling"], "initial_clustering_s": tm["initial_clustering"],
         "refinement_s": tm["refinement"], "reconstruction_s": tm["reconstruction"],
         "lobes_s": tm.get("lobes", 0.0), "lobe_setup_s": tm.get("lobe_setup", 0.0),
-        "lobe_gather_points": st.get("lobe_gather_points", 0), "lobe_elements": st.get("lobe_elements", 0),
-        "glossy_samples_s": tm.get("glossy_samples", 0.0), "glossy_sample_rays": st.get("glossy_sample_rays", 0),
+        "lobe_gather_points": st.get("lobe_gather_points", 0),
+        "lobe_elements": st.get("lobe_elements", 0), "glossy_samples_s": tm.get("glossy_samples", 0.0),
+        "glossy_sample_rays": st.get("glossy_sample_rays", 0),
         "tracing_share_stages": tracing / t_ls,
         "raw_Mrays_s": raw_rate / 1e6, "tracing_share_raw": st["shadow_rays"] / raw_rate / t_ls,
     }
