@@ -37,6 +37,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .errors import LightsliceError
 from .gather import GatherPoints
 from .kernel import TransportMatrix
 from .lighttree import luminance
@@ -192,7 +193,8 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: n
     off = np.concatenate([[0], np.cumsum(ncand)])
     total = int(off[-1])
     if total >= 2**32:
-        raise ValueError("lobes: too many cone tests for 32-bit indexing")
+        raise LightsliceError(f"lobes: {total} cone tests exceed 32-bit indexing; use fewer VPLs or "
+                              "lobes=false")
     off_d = mi.UInt32(off.astype(np.uint32))
     gid_d = mi.UInt32(gids.astype(np.uint32))
     cstart_d = mi.UInt32(start[gslice].astype(np.uint32))
