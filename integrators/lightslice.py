@@ -18,8 +18,11 @@ from lightslice_mi.lobes import (
     extra_representatives,
     glossy_without_cone,
     in_cone,
+    in_vpl_cone,
     lobe_cones,
     mask_rows,
+    vpl_cone_candidates,
+    vpl_lobe_cones,
 )
 from lightslice_mi.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.slicing import (
@@ -128,6 +131,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         self.local_share = read_prop(props, name, "local_share", 0.8, float, 0.0, 1.0, max_inclusive=False)
         self.lobes = read_prop(props, name, "lobes", True, bool)
         self.glossy_samples = read_prop(props, name, "glossy_samples", 4, int, 1, 64)
+
         super().__init__(props)
         self.last_slices: Slices | None = None
         self.last_R: mi.TensorXf | None = None
@@ -179,6 +183,19 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             R, masked = mask_rows(A, cones, R, np.asarray(reps).astype(np.int64), c_start, cand)
         else:
             cones = None
+        # ... and of the VPLs: gather points inside a glossy VPL's emission-lobe cone
+        vc = vpl_lobe_cones(A) if self.lobes else None
+        if vc is not None and vc.count > 0:
+            sid_np = np.asarray(slices.slice_id).astype(np.int64)
+            v_start, v_cand = vpl_cone_candidates(A, vc, sid_np, r)
+
+            def in_vc(i, j, active=True):
+                return in_vpl_cone(A, vc, i, j, active)
+
+            R, m2 = mask_rows(A, vc, R, np.asarray(reps).astype(np.int64), v_start, v_cand, pred=in_vc)
+            masked += m2
+        else:
+            vc = None
         times["lobe_setup"] = time.perf_counter() - t0
 
         # 3. Initial (global) light clustering of the columns of R.
@@ -221,6 +238,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             if cones is not None:
                 # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
                 ok &= ~in_cone(A, cones, i, j, ok)
+            if vc is not None:
+                ok &= ~in_vpl_cone(A, vc, i, j, ok)
             return j, w, ok & (w > 0)
 
         estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
@@ -230,11 +249,23 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             t0 = time.perf_counter()
             lobe_pairs = cone_sums(A, cones, sid_np, c_start, cand, estimate)
             times["lobes"] = time.perf_counter() - t0
+        if vc is not None:
+            t0 = time.perf_counter()
+
+            def only_vc(i, j):
+                hit = in_vpl_cone(A, vc, i, j)
+                return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
+
+            all_g = np.nonzero(sid_np < r)[0]
+            vpl_pairs = cone_sums(A, vc, sid_np, v_start, v_cand, estimate, pred=only_vc, gids=all_g)
+            lobe_pairs += vpl_pairs
+            times["vpl_lobes"] = time.perf_counter() - t0
         extra_pairs = 0
         if K > 1 and c_max > 0:
             t0 = time.perf_counter()
-            extra_pairs = extra_representatives(A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate,
-                                                INVALID_SLICE)
+            extra_pairs = extra_representatives(
+                A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
+                exclude=(lambda i, j, a: in_vpl_cone(A, vc, i, j, a)) if vc is not None else None)
             times["glossy_samples"] = time.perf_counter() - t0
 
         # Shadow rays actually traced: R's rows plus each slice's rows x its clusters.

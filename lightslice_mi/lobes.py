@@ -77,9 +77,20 @@ class LobeCones:
 
 def lobe_cones(gp: GatherPoints) -> LobeCones:
     """Probe each gather point's BSDF for a near-specular lobe around its mirror direction."""
-    active = gp.valid & ~gp.lambert
-    si = gp.si
-    ctx = mi.BSDFContext()
+    axis, cos_c = _probe(gp.si, gp.bsdf, gp.valid & ~gp.lambert, mi.BSDFContext())
+    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
+
+
+def vpl_lobe_cones(A: TransportMatrix) -> LobeCones:
+    """The same probe for INDIRECT VPLs (importance mode): the cone of a glossy VPL's emission lobe."""
+    vp = A.vpls
+    active = (vp.kind == VPLKind.INDIRECT) & ~vp.lambert
+    axis, cos_c = _probe(vp.si, vp.bsdf, active, mi.BSDFContext(mi.TransportMode.Importance))
+    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
+
+
+def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
+           ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float]:
     wi = si.wi
     r = mi.Vector3f(-wi.x, -wi.y, wi.z)
     up = mi.Vector3f(0.0, 0.0, 1.0)
@@ -88,7 +99,7 @@ def lobe_cones(gp: GatherPoints) -> LobeCones:
     t2 = dr.normalize(dr.cross(r, t1))
 
     def f(d: mi.Vector3f) -> mi.Float:
-        return luminance(gp.bsdf.eval(ctx, si, d, active))
+        return luminance(bsdf.eval(ctx, si, d, active))
 
     def ring(a: float) -> list[mi.Vector3f]:
         ca, sa = np.cos(a), np.sin(a)
@@ -110,7 +121,7 @@ def lobe_cones(gp: GatherPoints) -> LobeCones:
         found |= inside
     axis = si.to_world(r)
     dr.eval(axis, cos_c)
-    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
+    return axis, cos_c
 
 
 def in_cone(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
@@ -126,6 +137,48 @@ def in_cone(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
     d = p - x
     w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dr.squared_norm(d), 1e-30)))
     return mi.Bool(active) & (dr.dot(w, axis) >= cos_c)
+
+
+def in_vpl_cone(A: TransportMatrix, vc: LobeCones, i: mi.UInt32, j: mi.UInt32,
+                active: mi.Bool | bool = True) -> mi.Bool:
+    """Whether gather point i lies in the emission-lobe cone of VPL j."""
+    x = dr.gather(mi.Point3f, A.gp.si.p, i, active)
+    y = dr.gather(mi.Point3f, A.vpls.p, j, active)
+    axis = dr.gather(mi.Vector3f, vc.axis, j, active)
+    cos_c = dr.gather(mi.Float, vc.cos, j, active)
+    u = x - y
+    return mi.Bool(active) & (dr.dot(u, axis) >= cos_c * dr.norm(u))
+
+
+def vpl_cone_candidates(A: TransportMatrix, vc: LobeCones, slice_id: np.ndarray,
+                        num_slices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per slice, the VPLs whose emission-lobe cone can reach one of its gather points (CSR)."""
+    cosc = np.asarray(vc.cos, np.float64)
+    cone = np.nonzero(cosc < 1.5)[0]
+    start = np.zeros(num_slices + 1, np.int64)
+    ok_gp = slice_id < num_slices
+    if len(cone) == 0 or not ok_gp.any():
+        return start, np.zeros(0, np.uint32)
+    x = np.asarray(A.gp.si.p, np.float64).T[ok_gp]
+    sid = slice_id[ok_gp]
+    cnt = np.maximum(np.bincount(sid, minlength=num_slices), 1).astype(np.float64)
+    centre = np.stack([np.bincount(sid, x[:, k], num_slices) for k in range(3)], 1) / cnt[:, None]
+    rho = np.zeros(num_slices)
+    np.maximum.at(rho, sid, np.linalg.norm(x - centre[sid], axis=1))
+    y = np.asarray(A.vpls.p, np.float64).T[cone]
+    ax = np.asarray(vc.axis, np.float64).T[cone]
+    th = np.arccos(np.clip(cosc[cone], -1.0, 1.0))
+    lists = []
+    for s0 in range(0, num_slices, 16):
+        d = centre[s0:s0 + 16, None, :] - y[None, :, :]
+        dist = np.linalg.norm(d, axis=2)
+        cosang = np.sum(d * ax[None], axis=2) / np.maximum(dist, 1e-30)
+        spread = np.arcsin(np.clip(rho[s0:s0 + 16, None] / np.maximum(dist, 1e-30), 0.0, 1.0))
+        ok = (np.arccos(np.clip(cosang, -1.0, 1.0)) <= th[None] + spread + 1e-4) \
+            | (dist <= rho[s0:s0 + 16, None] * (1 + 1e-6) + 1e-6)
+        lists += [cone[np.nonzero(row)[0]].astype(np.uint32) for row in ok]
+    start[1:] = np.cumsum([len(v) for v in lists])
+    return start, np.concatenate(lists).astype(np.uint32)
 
 
 def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
@@ -181,7 +234,8 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
 
 
 def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: np.ndarray,
-               start: np.ndarray, cand: np.ndarray) -> Iterator[tuple[mi.UInt32, mi.UInt32, mi.UInt32]]:
+               start: np.ndarray, cand: np.ndarray, pred=None
+               ) -> Iterator[tuple[mi.UInt32, mi.UInt32, mi.UInt32]]:
     """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
 
     Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
@@ -207,7 +261,7 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: n
         c = lane - dr.gather(mi.UInt32, off_d, g)
         j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
         i = dr.gather(mi.UInt32, gid_d, g)
-        hit = in_cone(A, cones, i, j)
+        hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
         dr.schedule(hit, g, i, j)
         idx = dr.compress(hit)
         if dr.width(idx) == 0:
@@ -218,13 +272,14 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: n
 
 
 def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start: np.ndarray,
-              cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes") -> int:
+              cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes", pred=None, gids=None) -> int:
     """Add sum_{j in K_i} A(i, j) to ``out[i]`` for every gather point with a cone; returns the pair count."""
     cosc = np.asarray(cones.cos)
-    gids = np.nonzero((cosc < 1.5) & (slice_id < len(start) - 1))[0]
+    if gids is None:
+        gids = np.nonzero((cosc < 1.5) & (slice_id < len(start) - 1))[0]
     pairs = 0
     t0 = time.perf_counter()
-    for _, i, j in cone_pairs(A, cones, gids, slice_id[gids].astype(np.int64), start, cand):
+    for _, i, j in cone_pairs(A, cones, gids, slice_id[gids].astype(np.int64), start, cand, pred):
         dr.scatter_reduce(dr.ReduceOp.Add, out, A.element(i, j), i)
         dr.eval(out)
         pairs += dr.width(i)
@@ -234,15 +289,15 @@ def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start:
 
 
 def mask_rows(A: TransportMatrix, cones: LobeCones, R: mi.TensorXf, reps: np.ndarray,
-              start: np.ndarray, cand: np.ndarray) -> tuple[mi.TensorXf, int]:
+              start: np.ndarray, cand: np.ndarray, pred=None) -> tuple[mi.TensorXf, int]:
     """R with R(s, j) = 0 where VPL j lies in the cone of slice s's sampled gather point reps[s],
     and the number of entries zeroed."""
     cosc = np.asarray(cones.cos)
-    rows = np.nonzero(cosc[reps] < 1.5)[0]
+    rows = np.nonzero(cosc[reps] < 1.5)[0] if pred is None else np.arange(len(reps))
     n, ch = A.n, R.shape[2]
     flat = R.array
     zeroed = 0
-    for g, _, j in cone_pairs(A, cones, reps[rows], rows.astype(np.int64), start, cand):
+    for g, _, j in cone_pairs(A, cones, reps[rows], rows.astype(np.int64), start, cand, pred):
         row = dr.gather(mi.UInt32, mi.UInt32(rows.astype(np.uint32)), g)
         for c in range(ch):
             dr.scatter(flat, 0.0, (row * n + j) * ch + c)
@@ -261,7 +316,7 @@ def glossy_without_cone(gp: GatherPoints, cones: LobeCones | None) -> np.ndarray
 
 def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col: mi.UInt32,
                           rep_w: mi.Float, c_max: int, s: int, K: int, out: mi.Spectrum,
-                          invalid_slice: int, stage: str = "glossy samples") -> int:
+                          invalid_slice: int, stage: str = "glossy samples", exclude=None) -> int:
     """Add representatives 1..K-1 of every cluster to the gather points ``gids``, each weighted 1/K.
 
     Sample t of a gather point uses representatives t + s q, q = 0..K-1, of the K s drawn per cluster
@@ -293,6 +348,8 @@ def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UIn
         w = dr.gather(mi.Float, rep_w, slot, ok) * (1.0 / K)
         j = dr.gather(mi.UInt32, rep_col, slot, ok)
         ok &= w > 0
+        if exclude is not None:
+            ok &= ~exclude(i, j, ok)
         value = A.element(i, j, ok) * w
         summed = dr.block_reduce(dr.ReduceOp.Add, value, per, mode="symbolic") if per > 1 else value
         target = dr.gather(mi.UInt32, gid_d, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))

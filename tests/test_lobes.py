@@ -10,7 +10,15 @@ from conftest import load, render
 
 from lightslice_mi import metrics
 from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.lobes import cone_candidates, cone_sums, in_cone, lobe_cones
+from lightslice_mi.lobes import (
+    cone_candidates,
+    cone_sums,
+    in_cone,
+    in_vpl_cone,
+    lobe_cones,
+    vpl_cone_candidates,
+    vpl_lobe_cones,
+)
 
 STAIRCASE = "staircase2/scene.xml"
 
@@ -43,6 +51,37 @@ def test_lobe_split_is_exact():
     idx = dr.arange(mi.UInt32, A.m * n)
     assert pairs == int(dr.count(in_cone(A, cones, idx // n, idx % n))[0]) > 0
     assert float(np.asarray(lobe).sum()) > 0.0
+
+
+def test_vpl_lobe_split_is_exact():
+    # The transposed split: gather points inside a glossy VPL's emission cone, pairs already in a
+    # gather point's cone counted once.
+    A, sid, r = _matrix(load(STAIRCASE, 48, 27, 1), 3000)
+    cones, vc = lobe_cones(A.gp), vpl_lobe_cones(A)
+    assert vc.count > 0.02 * A.n  # VPLs on the polished floor
+    start, cand = cone_candidates(A, cones, sid, r)
+    v_start, v_cand = vpl_cone_candidates(A, vc, sid, r)
+    lobe = dr.zeros(mi.Spectrum, A.m)
+    cone_sums(A, cones, sid, start, cand, lobe)
+
+    def only_vc(i, j):
+        hit = in_vpl_cone(A, vc, i, j)
+        return hit & ~in_cone(A, cones, i, j, hit)
+
+    gids = np.nonzero(sid < r)[0]
+    pairs = cone_sums(A, vc, sid, v_start, v_cand, lobe, pred=only_vc, gids=gids)
+    n = A.n
+
+    def outside(i, k):
+        act = k < n
+        return k, mi.Float(1.0), act & ~in_cone(A, cones, i, k, act) & ~in_vpl_cone(A, vc, i, k, act)
+
+    rest = A.accumulate(n, outside)
+    np.testing.assert_allclose(np.asarray(lobe + rest), np.asarray(A.row_sums()), rtol=2e-4, atol=1e-7)
+    idx = dr.arange(mi.UInt32, A.m * n)
+    i, j = idx // n, idx % n
+    valid = dr.gather(mi.UInt32, mi.UInt32(sid.astype(np.uint32)), i) < r
+    assert pairs == int(dr.count(valid & only_vc(i, j))[0]) > 0
 
 
 def test_no_lobes_on_lambertian(cbox_path):
