@@ -71,13 +71,16 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     narrow lobe (e.g. staircase2's polished floor, roughness 0.01), the VPLs inside a cone K_i about
     its mirror direction are summed exactly, and LightSlice estimates the rest of the row: R's rows
     are masked by their gather point's cone after slice sampling, and a representative inside K_i
-    contributes nothing. Glossy gather points whose lobe is too wide for a cone (staircase2's wood
+    contributes nothing. The same holds transposed: gather points inside the emission-lobe cone of a
+    glossy VPL (one on the polished floor) are summed exactly for that VPL, and masked likewise.
+    Glossy gather points whose lobe is too wide for a cone (staircase2's wood
     and metal, roughness 0.1) average ``glossy_samples`` = K independent representatives per cluster
     instead of one (K times fewer variance there, K - 1 extra shadow rays per cluster). Measured on
     staircase2 at 320x180, 4 spp, 100k VPLs (average relative error against ``vpl``): 9.27 % without
     either; lobes: 3.73 % (the floor's pixels 19 -> 1.0 %) for about 104M exact elements (16-19 s);
-    + K = 2 / 4 / 8: 3.41 / 3.16 / 3.05 % for 1.5 / 3.8 / 9.1 s more. Lambertian scenes have neither
-    and render exactly as without.
+    + K = 2 / 4 / 8: 3.41 / 3.16 / 3.05 % for 1.5 / 3.8 / 9.1 s more; + the VPL-side cones (K = 4):
+    2.57 % for 0.9 s more (6M pairs). Lambertian scenes have none of these and render exactly as
+    without.
 
     .. pluginparameters::
 
@@ -110,7 +113,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
          the global ||R_j|| (0 = the paper's global norm; see step 5). In [0, 1). (Default: 0.8)
      * - lobes
        - |bool|
-       - Sum the VPLs inside near-specular lobes exactly (see above); false = the paper's pipeline.
+       - Sum the VPLs inside near-specular lobes of gather points, and the gather points inside those
+         of VPLs, exactly (see above); false = the paper's pipeline.
          (Default: true)
      * - glossy_samples
        - |int|

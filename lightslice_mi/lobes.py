@@ -25,6 +25,14 @@ norms), and a representative inside K_i contributes nothing. Both parts are unbi
 3. :func:`cone_pairs` tests each cone gather point against its slice's candidates and compresses the
    hits into (gather point, VPL) pairs; :func:`cone_sums` evaluates them, :func:`mask_rows` zeroes
    them in R.
+4. The transposed peak: a VPL on a polished surface emits into a narrow lobe, and the gather points
+   inside it (a wall or riser facing the floor's reflection) see a spike the slice's other rows do not.
+   :func:`vpl_lobe_cones` runs the same probe on INDIRECT VPLs (importance mode),
+   :func:`vpl_cone_candidates` keeps per slice the VPLs whose cone can reach the slice's bounding
+   sphere, and the pairs (i, j) with i in VPL j's cone are summed exactly and masked like K_i (a pair
+   in both cones is counted once, with the gather point's cone).
+5. :func:`extra_representatives`: glossy gather points without a cone average K representatives per
+   cluster (the integrator's ``glossy_samples``).
 """
 
 from __future__ import annotations
