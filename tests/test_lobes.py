@@ -97,7 +97,7 @@ def test_lobes_lower_glossy_error():
         img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000, "lobes": lobes}, seed=0)
         errs[lobes] = metrics.avg_relative_error(img, ref)
         assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
-    # measured 3.44 % with lobes, 7.55 % without
+    # measured 2.91 % with lobes, 6.21 % without (both with the default glossy_samples = 4)
     assert errs[True] <= 0.05 and errs[True] < 0.6 * errs[False], errs
 
 
@@ -105,7 +105,7 @@ def test_near_full_budget_glossy_is_close_to_reference():
     # One column short of n on a glossy scene: the cone sums, the masked R and the K representatives
     # of the glossy gather points (their slots and 1/K weights) together stay unbiased and beat the
     # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster; measured
-    # 2.1 % with lobes and K = 3, 3.0 % without either.)
+    # 2.3 % with lobes and K = 3, 3.0 % without either.)
     scene = load(STAIRCASE, 32, 18, 2, max_depth=8)
     common = {"num_vpls": 800, "max_depth": 8, "columns": 799, "max_slice_size": 16}
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 800, "max_depth": 8}, seed=3)
