@@ -180,26 +180,25 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         # 4b. Near-specular lobes: R's rows without the VPLs in their gather point's lobe cone K_i.
         t0 = time.perf_counter()
         cones = lobe_cones(gp) if self.lobes else None
-        lobe_pairs = masked = 0
-        if cones is not None and cones.count > 0:
-            sid_np = np.asarray(slices.slice_id).astype(np.int64)
-            c_start, cand = cone_candidates(A, cones, sid_np, r)
-            R, masked = mask_rows(A, cones, R, np.asarray(reps).astype(np.int64), c_start, cand)
-        else:
-            cones = None
         # ... and of the VPLs: gather points inside a glossy VPL's emission-lobe cone
         vc = vpl_lobe_cones(A) if self.lobes else None
-        if vc is not None and vc.count > 0:
+        cones = cones if cones is not None and cones.count > 0 else None
+        vc = vc if vc is not None and vc.count > 0 else None
+        lobe_pairs = masked = 0
+        if cones is not None or vc is not None:
             sid_np = np.asarray(slices.slice_id).astype(np.int64)
+            reps_np = np.asarray(reps).astype(np.int64)
+        if cones is not None:
+            c_start, cand = cone_candidates(A, cones, sid_np, r)
+            R, masked = mask_rows(A, cones, R, reps_np, c_start, cand)
+        if vc is not None:
             v_start, v_cand = vpl_cone_candidates(A, vc, sid_np, r)
 
             def in_vc(i, j, active=True):
                 return in_vpl_cone(A, vc, i, j, active)
 
-            R, m2 = mask_rows(A, vc, R, np.asarray(reps).astype(np.int64), v_start, v_cand, pred=in_vc)
+            R, m2 = mask_rows(A, vc, R, reps_np, v_start, v_cand, pred=in_vc)
             masked += m2
-        else:
-            vc = None
         times["lobe_setup"] = time.perf_counter() - t0
 
         # 3. Initial (global) light clustering of the columns of R.
@@ -243,7 +242,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
                 # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
                 ok &= ~in_cone(A, cones, i, j, ok)
             if vc is not None:
-                ok &= ~in_vpl_cone(A, vc, i, j, ok)
+                ok &= ~in_vc(i, j, ok)
             return j, w, ok & (w > 0)
 
         estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
@@ -257,11 +256,12 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             t0 = time.perf_counter()
 
             def only_vc(i, j):
-                hit = in_vpl_cone(A, vc, i, j)
+                hit = in_vc(i, j)
                 return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
 
             all_g = np.nonzero(sid_np < r)[0]
-            vpl_pairs = cone_sums(A, vc, sid_np, v_start, v_cand, estimate, pred=only_vc, gids=all_g)
+            vpl_pairs = cone_sums(A, vc, sid_np, v_start, v_cand, estimate, stage="vpl lobes",
+                                  pred=only_vc, gids=all_g)
             lobe_pairs += vpl_pairs
             times["vpl_lobes"] = time.perf_counter() - t0
         extra_pairs = 0
@@ -269,7 +269,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             t0 = time.perf_counter()
             extra_pairs = extra_representatives(
                 A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
-                exclude=(lambda i, j, a: in_vpl_cone(A, vc, i, j, a)) if vc is not None else None)
+                exclude=in_vc if vc is not None else None)
             times["glossy_samples"] = time.perf_counter() - t0
 
         # Shadow rays actually traced: R's rows plus each slice's rows x its clusters.

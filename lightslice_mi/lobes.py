@@ -158,6 +158,15 @@ def in_vpl_cone(A: TransportMatrix, vc: LobeCones, i: mi.UInt32, j: mi.UInt32,
     return mi.Bool(active) & (dr.dot(u, axis) >= cos_c * dr.norm(u))
 
 
+def _spheres(x: np.ndarray, sid: np.ndarray, num_slices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per slice, the centre (mean) and radius of the points ``x`` (k, 3) with slice ids ``sid``."""
+    cnt = np.maximum(np.bincount(sid, minlength=num_slices), 1).astype(np.float64)
+    centre = np.stack([np.bincount(sid, x[:, k], num_slices) for k in range(3)], 1) / cnt[:, None]
+    rho = np.zeros(num_slices)
+    np.maximum.at(rho, sid, np.linalg.norm(x - centre[sid], axis=1))
+    return centre, rho
+
+
 def vpl_cone_candidates(A: TransportMatrix, vc: LobeCones, slice_id: np.ndarray,
                         num_slices: int) -> tuple[np.ndarray, np.ndarray]:
     """Per slice, the VPLs whose emission-lobe cone can reach one of its gather points (CSR)."""
@@ -167,12 +176,7 @@ def vpl_cone_candidates(A: TransportMatrix, vc: LobeCones, slice_id: np.ndarray,
     ok_gp = slice_id < num_slices
     if len(cone) == 0 or not ok_gp.any():
         return start, np.zeros(0, np.uint32)
-    x = np.asarray(A.gp.si.p, np.float64).T[ok_gp]
-    sid = slice_id[ok_gp]
-    cnt = np.maximum(np.bincount(sid, minlength=num_slices), 1).astype(np.float64)
-    centre = np.stack([np.bincount(sid, x[:, k], num_slices) for k in range(3)], 1) / cnt[:, None]
-    rho = np.zeros(num_slices)
-    np.maximum.at(rho, sid, np.linalg.norm(x - centre[sid], axis=1))
+    centre, rho = _spheres(np.asarray(A.gp.si.p, np.float64).T[ok_gp], slice_id[ok_gp], num_slices)
     y = np.asarray(A.vpls.p, np.float64).T[cone]
     ax = np.asarray(vc.axis, np.float64).T[cone]
     th = np.arccos(np.clip(cosc[cone], -1.0, 1.0))
@@ -209,12 +213,8 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
     ax = np.asarray(cones.axis, np.float64).T[has]
     th = np.arccos(np.clip(cosc[has], -1.0, 1.0))
     sid = slice_id[has].astype(np.int64)
-    cnt = np.bincount(sid, minlength=num_slices).astype(np.float64)
-    occupied = np.nonzero(cnt)[0]
-    centre = np.stack([np.bincount(sid, x[:, k], num_slices) for k in range(3)], 1)
-    centre /= np.maximum(cnt, 1)[:, None]
-    rho = np.zeros(num_slices)
-    np.maximum.at(rho, sid, np.linalg.norm(x - centre[sid], axis=1))
+    occupied = np.nonzero(np.bincount(sid, minlength=num_slices))[0]
+    centre, rho = _spheres(x, sid, num_slices)
     a = np.stack([np.bincount(sid, ax[:, k], num_slices) for k in range(3)], 1)
     a /= np.maximum(np.linalg.norm(a, axis=1), 1e-12)[:, None]
     beta = np.zeros(num_slices)
