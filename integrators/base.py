@@ -19,6 +19,8 @@ from lightslice_mi.errors import LightsliceError
 from lightslice_mi.gather import sample_gather_points
 from lightslice_mi.kernel import TransportMatrix
 from lightslice_mi.progress import Progress, warn
+from lightslice_mi.region import camera_region
+from lightslice_mi.usefulness import LOW_USEFULNESS, vpl_usefulness
 from lightslice_mi.vpl import generate_vpls
 
 _MISSING = object()
@@ -68,9 +70,15 @@ class ManyLightsIntegrator(ADIntegrator):
          -1 is not allowed (VPL paths need a bound). (Default: 8)
      * - clamp
        - |float|
-       - Distance clamp: d^2 >= (clamp x scene bounding-box diagonal)^2 in the geometry term. The
-         authors use 0.025 (0.05 x half the diagonal), which darkens Sponza by 4.5 %; the default
-         loses 1.9 % there and 0.3 % in the Cornell box (README, "Clamping"). (Default: 0.005)
+       - Distance clamp: d^2 >= (clamp x D)^2 in the geometry term, D the diagonal of the box the
+         gather points fill (what the camera sees, :mod:`lightslice_mi.region`), so a large ground
+         plane or sky dome around the visible part does not change it. 0 disables it. (Default: 0.005)
+     * - aim_share
+       - |float|
+       - Share of the particles from infinite emitters (env map, sun/sky, constant, directional) that
+         start on nested disks about the region the camera sees (density falling off as 1/distance^2);
+         the rest start on the whole scene's disk, as in Mitsuba's ``sample_ray``; all are weighted
+         by the mixture density (unbiased). 0 emits over the whole scene only. (Default: 0.9)
     """
 
     #: XML name, used in messages.
@@ -82,6 +90,7 @@ class ManyLightsIntegrator(ADIntegrator):
         self.num_vpls = read_prop(props, name, "num_vpls", 100_000, int, 1, 50_000_000)
         max_depth = read_prop(props, name, "max_depth", 8, int, 1, 64)
         self.clamp = read_prop(props, name, "clamp", 0.005, float, 0.0, 1.0)
+        self.aim_share = read_prop(props, name, "aim_share", 0.9, float, 0.0, 1.0)
         props["max_depth"] = max_depth
         super().__init__(props)
         self.max_depth = max_depth
@@ -102,7 +111,7 @@ class ManyLightsIntegrator(ADIntegrator):
     def to_string(self) -> str:
         extra = self.describe()
         return (f"{type(self).__name__}[num_vpls = {self.num_vpls}, max_depth = {self.max_depth}, "
-                f"clamp = {self.clamp}{', ' + extra if extra else ''}]")
+                f"clamp = {self.clamp}, aim_share = {self.aim_share}{', ' + extra if extra else ''}]")
 
     def aov_names(self) -> list[str]:
         return []
@@ -137,7 +146,8 @@ class ManyLightsIntegrator(ADIntegrator):
             else:
                 progress.update("VPLs", 0.0)
                 t0 = time.perf_counter()
-                vpls = generate_vpls(scene, self.num_vpls, self.max_depth, seed)
+                region = camera_region(scene, gp)
+                vpls = generate_vpls(scene, self.num_vpls, self.max_depth, seed, region, self.aim_share)
                 dr.sync_thread()
                 times["vpls"] = time.perf_counter() - t0
                 A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
@@ -145,12 +155,21 @@ class ManyLightsIntegrator(ADIntegrator):
                 estimate = self.solve(A, seed, stats)
                 value = gp.emission + estimate
                 stats.update(vpls=vpls.count, vpls_direct=vpls.n_direct, vpls_indirect=vpls.n_indirect,
-                             light_paths=vpls.light_paths,
+                             light_paths=vpls.light_paths, region=region.summary(),
+                             clamp_distance=A.d_min,
                              kernel_seconds=A.stats.seconds,
                              kernel_by_stage={k: {"elements": e, "seconds": s}
                                               for k, (e, s) in A.stats.by_stage.items()})
                 # Integrators that know which elements they skipped report their own ray count.
                 stats.setdefault("shadow_rays", A.stats.elements)
+                t0 = time.perf_counter()
+                useful = vpl_usefulness(A)
+                stats.update(useful.summary())
+                times["vpl_usefulness"] = time.perf_counter() - t0
+                if useful.rows and useful.share < LOW_USEFULNESS:
+                    warn(f"{self.plugin_name}: only {100 * useful.share:.1f} % of the VPLs reach any of "
+                         f"{useful.rows} sampled gather points: most light paths end where the camera "
+                         "does not look (the image is noisier than its VPL count suggests)")
                 for key, secs in stats.pop("times", {}).items():
                     times[key] = secs
 

@@ -227,7 +227,7 @@ class LightcutsIntegrator(ManyLightsIntegrator):
        - |int|
        - Largest cut (clusters per gather point); 0 means unlimited (n VPLs, but at most
          8192 clusters awaiting refinement). (Default: 1000)
-     * - num_vpls, max_depth, clamp
+     * - num_vpls, max_depth, clamp, aim_share
        - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
     """
 

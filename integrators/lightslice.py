@@ -84,7 +84,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
 
     .. pluginparameters::
 
-     * - num_vpls, max_depth, clamp
+     * - num_vpls, max_depth, clamp, aim_share
        - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
      * - columns
        - |int|

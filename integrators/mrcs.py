@@ -49,7 +49,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
 
     .. pluginparameters::
 
-     * - num_vpls, max_depth, clamp
+     * - num_vpls, max_depth, clamp, aim_share
        - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
      * - rows
        - |int|

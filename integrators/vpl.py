@@ -19,7 +19,7 @@ class VPLIntegrator(ManyLightsIntegrator):
 
     .. pluginparameters::
 
-     * - num_vpls, max_depth, clamp
+     * - num_vpls, max_depth, clamp, aim_share
        - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
     """
 

@@ -56,6 +56,7 @@ import numpy as np
 
 from .errors import LightsliceError
 from .metrics import REC709
+from .rng import Stream, numpy_rng
 from .slicing import segment_ids
 
 #: Number of bins along the projection line when searching the best cut of a split.
@@ -157,7 +158,8 @@ def _splitmix64(x: mi.UInt64) -> mi.UInt64:
 
 def _uniform64(key: mi.UInt64, seed: int) -> mi.Float64:
     """Uniform [0, 1) double from a 64-bit key and a seed."""
-    s = int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xC1A5]).generate_state(1, np.uint64)[0])
+    seq = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, Stream.COUNT_SKETCH])
+    s = int(seq.generate_state(1, np.uint64)[0])
     h = _splitmix64(mi.UInt64(key) ^ mi.UInt64(s))
     return mi.Float64(h >> 11) * (1.0 / 9007199254740992.0)
 
@@ -363,7 +365,7 @@ def initial_clusters(R: mi.TensorXf, num_clusters: int, seed: int, proj_dim: int
         raise LightsliceError(f"initial_clusters: num_clusters must be >= 1, got {num_clusters!r}")
     if int(proj_dim) < 1:
         raise LightsliceError(f"initial_clusters: proj_dim must be >= 1, got {proj_dim!r}")
-    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x1C])
+    rng = numpy_rng(seed, Stream.INITIAL_CLUSTERING)
     rowsum = _row_sums(R)  # sum_q R_q, a 3r vector
     w, dot = _column_norms_dot(R, rowsum)
     w_np = _np(w).astype(np.float64)
@@ -1138,7 +1140,7 @@ class _Batch:
         """
         cdf = dr.prefix_reduce(dr.ReduceOp.Add, mi.Float64(wT), exclusive=False)
         dr.eval(cdf)
-        rng = np.random.default_rng([self.seed & 0xFFFFFFFF, 0x5B1, step])
+        rng = numpy_rng(self.seed, Stream.REFINEMENT, step)
         uu = rng.random((self.n_slices, 2))[self.slices_b[act]]
         lo2 = _u32(np.repeat(seg_start, 2))
         nz2 = _u32(np.repeat(nz, 2))
@@ -1435,7 +1437,7 @@ def _projected_matrix(R: mi.TensorXf, proj_dim: int, seed: int) -> mi.TensorXf:
     the reduced columns in D dimensions with exact norms, as MRCS clusters them."""
     r, n = _shape_rn(R)
     w = column_norms(R)
-    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x3C])
+    rng = numpy_rng(seed, Stream.MRCS_SPLIT)
     P, D = _count_sketch(R, w, int(proj_dim), rng)
     rows = -(-D // 3)
     lane = dr.arange(mi.UInt32, rows * n * 3)

@@ -33,6 +33,8 @@ class GatherPoints:
         spp: samples (gather points) per pixel.
         grid: (width, height) of the pixel grid the gather points cover (gather point i belongs to
             pixel i // spp, row-major), the film's crop plus its border if it samples the border.
+        region: the :class:`~lightslice_mi.region.CameraRegion` of these points, once computed
+            (:func:`lightslice_mi.region.camera_region`).
     """
 
     si: mi.SurfaceInteraction3f
@@ -47,6 +49,7 @@ class GatherPoints:
     wavelengths: object
     spp: int
     grid: tuple[int, int] = (0, 0)
+    region: object = None
 
     @property
     def m(self) -> int:

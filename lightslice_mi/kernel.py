@@ -5,8 +5,9 @@
 with beta_i the camera-path weight of gather point i, f_i its BSDF (Mitsuba's ``eval`` includes the
 cosine), G the clamped geometry term 1 / max(d^2, d_min^2) (1 for directional VPLs), E_j the VPL's
 emission towards the gather point (:class:`~lightslice_mi.vpl.VPLKind`) and V a shadow ray.
-d_min = ``clamp`` x scene bounding-box diagonal: clamping bounds the 1/d^2 spike next to VPLs at the
-price of some lost energy in corners (measured in the README).
+d_min = ``clamp`` x the diagonal of the box the gather points fill (:mod:`lightslice_mi.region`), so the
+clamp means the same length inside a room whether or not a large site or sky dome surrounds it: clamping
+bounds the 1/d^2 spike next to VPLs at the price of some lost energy in corners.
 
 The kernel is evaluated symbolically for arbitrary (row, column) index arrays, and
 :meth:`TransportMatrix.accumulate` drives it in chunks of at most ``chunk`` elements, each chunk one
@@ -26,6 +27,7 @@ import numpy as np
 
 from .errors import LightsliceError
 from .gather import GatherPoints
+from .region import camera_region
 from .vpl import VPLKind, VPLs
 
 #: Default number of matrix elements per fused kernel launch.
@@ -64,7 +66,8 @@ class TransportMatrix:
         scene: the Mitsuba scene (for shadow rays).
         gp: gather points (rows).
         vpls: virtual point lights (columns).
-        clamp: distance clamp as a fraction of the scene's bounding-box diagonal.
+        clamp: distance clamp as a fraction of the camera region's diagonal
+            (:attr:`lightslice_mi.region.CameraRegion.diagonal`).
         max_depth: longest path length; elements whose path would be longer are zero.
         chunk: elements per fused kernel launch.
     """
@@ -76,8 +79,10 @@ class TransportMatrix:
         self.vpls = vpls
         self.max_depth = max_depth
         bbox = scene.bbox()
+        #: the scene's diagonal (the light tree's length scale)
         self.diagonal = float(dr.norm(bbox.extents())) if bbox.valid() else 1.0
-        self.d_min = clamp * self.diagonal
+        self.region = camera_region(scene, gp)
+        self.d_min = clamp * self.region.diagonal
         self.chunk = int(chunk)
         self.stats = ElementStats()
         kinds = set(np.unique(np.asarray(vpls.kind)).tolist()) if vpls.count else set()
@@ -250,9 +255,45 @@ class TransportMatrix:
             raise LightsliceError(f"rows: {r} x {n} x {channels} elements exceed 32-bit indexing; "
                                   "use fewer rows or VPLs")
         flat = dr.empty(mi.Float, r * n * channels)
+        t0 = time.perf_counter()
+        for row, i, j, done in self._full_row_tiles(row_idx):
+            value = self.element(i, j, True, bsdf=bsdf)
+            dr.eval(value)
+            base = (row * dr.opaque(mi.UInt32, n) + j) * channels
+            for c in range(channels):
+                dr.scatter(flat, value[c], base + c)
+            dr.eval(flat)
+            if self.progress is not None:
+                dr.sync_thread()
+                self.progress(stage, done)
+        dr.sync_thread()
+        self.stats.add(stage, r * n, time.perf_counter() - t0)
+        return mi.TensorXf(flat, shape=(r, n, channels))
+
+    def column_hits(self, row_idx: mi.UInt32, stage: str) -> np.ndarray:
+        """Per column j, the number of rows i in ``row_idx`` with A(i, j) > 0 (uint32, shape (n,))."""
+        r, n = dr.width(row_idx), self.n
+        hits = dr.zeros(mi.UInt32, n)
+        if r == 0 or n == 0:
+            return np.zeros(n, np.uint32)
+        t0 = time.perf_counter()
+        for _, i, j, _ in self._full_row_tiles(row_idx):
+            positive = dr.any(self.element(i, j, True) > 0.0)
+            dr.scatter_reduce(dr.ReduceOp.Add, hits, mi.UInt32(1), j, positive)
+            dr.eval(hits)
+        dr.sync_thread()
+        self.stats.add(stage, r * n, time.perf_counter() - t0)
+        return np.array(hits, dtype=np.uint32)
+
+    def _full_row_tiles(self, row_idx: mi.UInt32):
+        """Tiles of at most ``chunk`` elements over rows ``row_idx`` x all n columns.
+
+        Yields (local row, gather-point index i, column j, share of the rows done after this tile);
+        offsets are opaque so every tile reuses one compiled kernel.
+        """
+        r, n = dr.width(row_idx), self.n
         nk = min(n, self.chunk)
         nr = max(1, min(r, self.chunk // nk))
-        t0 = time.perf_counter()
         for r0 in range(0, r, nr):
             cur_r = min(nr, r - r0)
             for k0 in range(0, n, nk):
@@ -260,20 +301,8 @@ class TransportMatrix:
                 idx = dr.arange(mi.UInt32, cur_r * cur_k)
                 local_i = idx // dr.opaque(mi.UInt32, cur_k)
                 row = local_i + dr.opaque(mi.UInt32, r0)
-                i = dr.gather(mi.UInt32, row_idx, row)
                 j = idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
-                value = self.element(i, j, True, bsdf=bsdf)
-                dr.eval(value)
-                base = (row * dr.opaque(mi.UInt32, n) + j) * channels
-                for c in range(channels):
-                    dr.scatter(flat, value[c], base + c)
-                dr.eval(flat)
-                if self.progress is not None:
-                    dr.sync_thread()
-                    self.progress(stage, (r0 + cur_r) / r)
-        dr.sync_thread()
-        self.stats.add(stage, r * n, time.perf_counter() - t0)
-        return mi.TensorXf(flat, shape=(r, n, channels))
+                yield row, dr.gather(mi.UInt32, row_idx, row), j, (r0 + cur_r) / r
 
     def rows(self, row_idx: mi.UInt32, stage: str = "rows", bsdf: bool = True) -> np.ndarray:
         """Full rows A(row_idx, :) as a float32 numpy array of shape (r, n, C) (see :meth:`rows_tensor`)."""

@@ -24,6 +24,7 @@ import mitsuba as mi
 import numpy as np
 
 from .errors import LightsliceError
+from .rng import Stream, numpy_rng
 
 #: Slice id of gather points that belong to no slice (their camera ray hit nothing).
 INVALID_SLICE = 0xFFFFFFFF
@@ -325,7 +326,7 @@ def sample_representatives(slices: Slices, seed: int) -> mi.UInt32:
     r = slices.count
     if r == 0:
         return mi.UInt32()
-    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x51CE])
+    rng = numpy_rng(seed, Stream.SLICE_ROWS)
     sizes = np.asarray(slices.sizes, np.int64)
     local = np.minimum((rng.random(r) * sizes).astype(np.int64), sizes - 1)
     pos = (np.asarray(slices.offsets[:-1], np.int64) + local).astype(np.uint32)

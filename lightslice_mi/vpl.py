@@ -39,6 +39,8 @@ import mitsuba as mi
 import numpy as np
 
 from .gather import lambertian_probe
+from .region import CameraRegion
+from .rng import PARTICLE_BATCHES, Stream, pcg32
 
 
 class VPLKind:
@@ -106,13 +108,6 @@ def split_budget(num_vpls: int, max_depth: int) -> tuple[int, int]:
     return n_direct, num_vpls - n_direct
 
 
-def _rng(seed: int, size: int, stream: int) -> mi.PCG32:
-    """Independent PCG32 streams: one per lane, a different sequence per (seed, stream)."""
-    state = (seed * 0x9E3779B97F4A7C15 + stream * 0xD1B54A32D192ED03) & 0xFFFFFFFFFFFFFFFF
-    seq = dr.arange(mi.UInt64, size) + mi.UInt64(stream << 40)
-    return mi.PCG32(size, initstate=mi.UInt64(state), initseq=seq)
-
-
 def _emitter_kind(emitter: mi.Emitter) -> int:
     flags = emitter.flags()
     if flags & (mi.EmitterFlags.Infinite | mi.EmitterFlags.DeltaDirection):
@@ -154,8 +149,13 @@ def _emitter_key(emitter: mi.Emitter) -> tuple:
     return (geo, str(emitter))
 
 
-def emitter_table(scene: mi.Scene, probes: int = 1024) -> EmitterTable:
-    """Sorted emitters and their power (luminance flux), estimated from ``probes`` rays each."""
+def emitter_table(scene: mi.Scene, probes: int = 1024, aim: Aim | None = None) -> EmitterTable:
+    """Sorted emitters and their power (luminance flux), estimated from ``probes`` rays each.
+
+    Infinite emitters emit through a disk covering the whole scene; with an ``aim`` their power counts
+    only the flux through the camera region's disk (:attr:`Aim.power_scale`), the part that can light
+    what the camera sees, so a sky over a large site does not take every VPL from the room's lamps.
+    """
     ems = sorted(scene.emitters(), key=_emitter_key)
     kinds = np.array([_emitter_kind(e) for e in ems], dtype=np.uint32)
     table = mi.EmitterPtr(ems)
@@ -168,6 +168,8 @@ def emitter_table(scene: mi.Scene, probes: int = 1024) -> EmitterTable:
     lum = mi.luminance(weight) if dr.size_v(mi.Spectrum) == 3 else weight[0]
     lum = dr.select(dr.isfinite(lum), dr.maximum(lum, 0.0), 0.0)
     power = np.array(dr.block_reduce(dr.ReduceOp.Add, lum, probes), dtype=np.float64) / probes
+    if aim is not None:
+        power = np.where(kinds == VPLKind.DIRECTIONAL, power * aim.power_scale, power)
     return EmitterTable(emitters=table, kinds=kinds, power=power)
 
 
@@ -202,7 +204,7 @@ def sample_direct_vpls(scene: mi.Scene, table: EmitterTable, count: int, seed: i
     emitter_idx = mi.UInt32(np.repeat(np.arange(table.count, dtype=np.uint32), alloc))
     local = mi.UInt32((np.arange(count) - np.repeat(first, alloc)).astype(np.uint32))
     per_emitter = mi.Float(np.repeat(alloc, alloc).astype(np.float32))
-    rng = _rng(seed, 1, 1)
+    rng = pcg32(seed, 1, Stream.DIRECT_VPLS)
     rot = mi.Point2f(rng.next_float32(), rng.next_float32())
     dr.eval(rot)
     u2 = mi.Point2f(mi.radical_inverse_2(local, mi.UInt32(0)), mi.sobol_2(local, mi.UInt32(0))) + rot
@@ -242,18 +244,112 @@ def sample_direct_vpls(scene: mi.Scene, table: EmitterTable, count: int, seed: i
     }
 
 
+#: Aim only when the scene's bounding sphere is at least this many times the camera region's: below,
+#: Mitsuba's own disk already puts >= 1/16 of the particles into the region, and the mixture's spread of
+#: particle weights (heavier particles away from the region) costs more than the denser region gains.
+MIN_AIM_RATIO = 4.0
+
+
+@dataclass(frozen=True)
+class Aim:
+    """Where particles from infinite emitters start (:mod:`lightslice_mi.region`).
+
+    Disk points are drawn, with probability ``share``, from ``levels`` nested disks about ``center``
+    (the camera region's sphere projected along the particle's direction) of radii ``radius`` x 2^k,
+    k = 0 .. levels - 1, one chosen uniformly, the largest covering the whole scene; otherwise from the
+    disk of the scene's bounding sphere (``scene_center``, ``scene_radius``), Mitsuba's own emission
+    disk. The nested disks give a density that falls off as 1 / rho^2 with the distance rho from the
+    region, as the solid angle that a surface at rho subtends from the region does: the ground just
+    outside a window is sampled densely, the far end of the site sparsely, and no surface of the scene
+    is left with a vanishing density (which would give rare, heavy particles). ``share = 0`` is
+    Mitsuba's ``sample_ray``.
+    """
+
+    center: tuple[float, float, float]
+    radius: float
+    scene_center: tuple[float, float, float]
+    scene_radius: float
+    share: float
+
+    @classmethod
+    def of(cls, region: CameraRegion | None, share: float) -> Aim | None:
+        """The aim for a camera region, or None where aiming does not pay (:data:`MIN_AIM_RATIO`)."""
+        if region is None or share <= 0.0 or region.scene_radius < MIN_AIM_RATIO * region.aim_radius:
+            return None
+        return cls(tuple(float(v) for v in region.aim_center), float(region.aim_radius),
+                   tuple(float(v) for v in region.scene_center), float(region.scene_radius), float(share))
+
+    @property
+    def levels(self) -> int:
+        """Nested disks: radius x 2^(levels - 1) >= the scene's radius + the centres' distance."""
+        reach = self.scene_radius + float(np.linalg.norm(np.subtract(self.center, self.scene_center)))
+        return 1 + max(0, math.ceil(math.log2(max(reach / self.radius, 1.0))))
+
+    @property
+    def power_scale(self) -> float:
+        """Share of an infinite emitter's scene-disk flux that crosses the camera region's disk."""
+        return min(1.0, (self.radius / self.scene_radius) ** 2)
+
+
+def sample_infinite_rays(emitter: mi.EmitterPtr, aim: Aim, u_dir: mi.Point2f, u_sel: mi.Float,
+                         u_disk: mi.Point2f, active: mi.Bool) -> tuple[mi.Ray3f, mi.Spectrum]:
+    """Particles from infinite emitters aimed at the camera region (:class:`Aim`).
+
+    The direction w towards the emitter comes from ``sample_direction`` (weight L(w) / p(w)); the ray
+    starts at a point x of the plane perpendicular to w drawn from the mixture
+    p_A(x) = s / K sum_k 1[x in D_k] / |D_k| + (1 - s) 1[x in D_scene] / |D_scene| and carries
+    L(w) / (p(w) p_A(x)): an unbiased estimate of the flux, since D_scene covers every ray that can
+    hit the scene and p_A > 0 on all of it.
+    """
+    cb = mi.Point3f(*aim.scene_center)
+    it = dr.zeros(mi.Interaction3f)
+    it.p = cb
+    ds, w_dir = emitter.sample_direction(it, u_dir, active)
+    d = ds.d
+    frame = mi.Frame3f(d)
+    cs = mi.Point3f(*aim.center)
+    cs = cs - dr.dot(cs - cb, d) * d  # the region's centre projected onto the plane through cb
+    disk = mi.warp.square_to_uniform_disk_concentric(u_disk)
+    offset = frame.s * disk.x + frame.t * disk.y
+    levels, share, rb = aim.levels, aim.share, aim.scene_radius
+    nested = u_sel < share
+    level = dr.minimum(mi.UInt32(u_sel / share * levels), levels - 1)
+    radius = aim.radius * dr.power(2.0, mi.Float(level))
+    x = dr.select(nested, cs + radius * offset, cb + rb * offset)
+    slack = 1.0 + 1e-5
+    pdf = dr.select(dr.squared_norm(x - cb) <= rb * rb * slack, (1.0 - share) / (dr.pi * rb * rb), 0.0)
+    rho2 = dr.squared_norm(x - cs)
+    for k in range(levels):
+        rk = aim.radius * 2.0**k
+        pdf += dr.select(rho2 <= rk * rk * slack, share / levels / (dr.pi * rk * rk), 0.0)
+    origin = x + d * (rb * 1.01 + dr.norm(cs - cb))
+    ray = mi.Ray3f(mi.Point3f(origin), -d)
+    weight = dr.select(active & (pdf > 0.0), mi.Spectrum(w_dir) / dr.maximum(pdf, 1e-30), 0.0)
+    return ray, weight
+
+
 def _trace_particles(scene: mi.Scene, table: EmitterTable, paths: int, max_depth: int, seed: int,
-                     stream: int, rr_depth: int = 3) -> list[dict]:
+                     stream: int, rr_depth: int = 3, aim: Aim | None = None) -> list[dict]:
     """Trace ``paths`` light paths; return per-bounce lists of deposited (compacted) vertices.
 
-    The emitter of a path is chosen proportionally to its power (see :class:`EmitterTable`).
+    The emitter of a path is chosen proportionally to its power (see :class:`EmitterTable`); paths
+    from infinite emitters start on the disks of ``aim`` when it is given (:func:`sample_infinite_rays`).
     """
-    rng = _rng(seed, paths, stream)
+    rng = pcg32(seed, paths, stream)
     dist = mi.DiscreteDistribution(mi.Float(table.power.astype(np.float32)))
     e_idx, u_rest, pmf = dist.sample_reuse_pmf(rng.next_float32())
     emitter = dr.gather(mi.EmitterPtr, table.emitters, e_idx)
-    ray, beta = emitter.sample_ray(0.0, u_rest, mi.Point2f(rng.next_float32(), rng.next_float32()),
-                                   mi.Point2f(rng.next_float32(), rng.next_float32()), mi.Bool(True))
+    u_a = mi.Point2f(rng.next_float32(), rng.next_float32())
+    u_b = mi.Point2f(rng.next_float32(), rng.next_float32())
+    if aim is not None and (table.kinds == VPLKind.DIRECTIONAL).any():
+        infinite = dr.gather(mi.UInt32, mi.UInt32(table.kinds), e_idx) == VPLKind.DIRECTIONAL
+        ray, beta = emitter.sample_ray(0.0, u_rest, u_a, u_b, ~infinite)
+        # the direction takes u_b (sample_ray's direction sample), the disk u_a; u_rest picks the disk
+        ray_i, beta_i = sample_infinite_rays(emitter, aim, u_b, u_rest, u_a, infinite)
+        ray = dr.select(infinite, ray_i, ray)
+        beta = dr.select(infinite, beta_i, beta)
+    else:
+        ray, beta = emitter.sample_ray(0.0, u_rest, u_a, u_b, mi.Bool(True))
     beta = mi.Spectrum(beta) / dr.maximum(pmf, 1e-30)
     beta0 = dr.maximum(dr.max(beta), 1e-30)
     active = dr.isfinite(dr.max(beta)) & (dr.max(beta) > 0)
@@ -292,14 +388,15 @@ def _trace_particles(scene: mi.Scene, table: EmitterTable, paths: int, max_depth
 
 
 def sample_indirect_vpls(scene: mi.Scene, table: EmitterTable, count: int, max_depth: int,
-                         seed: int) -> tuple[dict, int]:
+                         seed: int, aim: Aim | None = None) -> tuple[dict, int]:
     """Indirect VPLs by particle tracing (module docstring); returns fields and the number of paths."""
     chunks: list[dict] = []
     deposited = 0
     paths = 0
     batch = max(count, 1024)
-    for attempt in range(16):
-        got = _trace_particles(scene, table, batch, max_depth, seed, stream=2 + attempt)
+    for attempt in range(PARTICLE_BATCHES):
+        got = _trace_particles(scene, table, batch, max_depth, seed, Stream.PARTICLES + attempt,
+                               aim=aim)
         paths += batch
         chunks += got
         deposited += sum(dr.width(c["beta"]) for c in got)
@@ -318,7 +415,8 @@ def sample_indirect_vpls(scene: mi.Scene, table: EmitterTable, count: int, max_d
     weight = 1.0 / paths
     if deposited > count:
         # Uniform subset without replacement, re-weighted: unbiased (Russian roulette over VPLs).
-        keep = np.sort(np.random.default_rng(seed + 7).choice(deposited, size=count, replace=False))
+        subset = np.random.default_rng(seed + Stream.VPL_SUBSET)
+        keep = np.sort(subset.choice(deposited, size=count, replace=False))
         sel = mi.UInt32(keep.astype(np.uint32))
         si, bsdf, beta, depth = (dr.gather(type(x), x, sel) for x in (si, bsdf, beta, depth))
         weight *= deposited / count
@@ -353,10 +451,16 @@ def _concat(parts: list):
     return out
 
 
-def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int) -> VPLs:
-    """All n VPLs of a scene, deterministic for a given seed (direct first, then indirect)."""
+def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int,
+                  region: CameraRegion | None = None, aim_share: float = 0.0) -> VPLs:
+    """All n VPLs of a scene, deterministic for a given seed (direct first, then indirect).
+
+    With a camera ``region`` and ``aim_share > 0``, particles from infinite emitters are aimed at it
+    (:class:`Aim`); ``aim_share = 0`` emits them as Mitsuba's ``sample_ray`` does.
+    """
     n_direct, n_indirect = split_budget(num_vpls, max_depth)
-    table = emitter_table(scene)
+    aim = Aim.of(region, aim_share)
+    table = emitter_table(scene, aim=aim)
     if not (table.power > 0).any():
         from .progress import warn
 
@@ -365,7 +469,7 @@ def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int) -> 
     n_direct = dr.width(parts[0]["kind"])
     paths = 0
     if n_indirect > 0 and (table.power > 0).any():
-        ind, paths = sample_indirect_vpls(scene, table, n_indirect, max_depth, seed)
+        ind, paths = sample_indirect_vpls(scene, table, n_indirect, max_depth, seed, aim)
         if ind:
             parts.append(ind)
     fields = {k: _concat([p[k] for p in parts]) for k in parts[0]}

@@ -1,0 +1,148 @@
+"""Is the VPL estimator right, and stable between seeds? ``vpl`` against a converged ``path`` (issue 11).
+
+    python -m benchmarks.placement [--quick] [--resolution 48x27] [--scenes NAME ...]
+
+Per scene, at max_depth 8: Mitsuba's ``path`` at ``--path-spp`` samples per pixel (its own noise: the
+standard error of the image mean from four independent quarters), then the brute-force ``vpl`` image at
+20k and 100k VPLs for five seeds, with infinite-emitter particles aimed at the camera region (the
+default, ``aim_share = 0.9``) and, at 20k, emitted over the whole scene as Mitsuba's ``sample_ray`` does
+(``aim_share = 0``). Reported: the mean over seeds of (image mean / path mean), its coefficient of
+variation over seeds, and the VPL-usefulness share (:mod:`lightslice_mi.usefulness`). Writes
+``results/placement.md`` / ``.json`` and ``placement.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import lightslice_mi  # noqa: F401  (selects libLLVM before mitsuba loads drjit)
+
+# isort: split
+import mitsuba as mi  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.common import RESULTS, ROOT, md_table, shared_scenes, write_results  # noqa: E402
+from lightslice_mi.progress import set_quiet  # noqa: E402
+
+
+def scenes() -> dict[str, str]:
+    shared = shared_scenes()
+    return {
+        "window_room/sunsky": str(ROOT / "scenes/window_room/sunsky.xml"),
+        "window_room/envmap": str(ROOT / "scenes/window_room/envmap.xml"),
+        "dark_hall": str(ROOT / "scenes/dark_hall/scene.xml"),
+        "default": str(ROOT / "scenes/default.xml"),
+        "cbox": str(shared / "cbox/cbox.xml"),
+        "veach-ajar": str(shared / "veach-ajar/scene.xml"),
+        "staircase2": str(shared / "staircase2/scene.xml"),
+        "sponza/sunsky": str(shared / "sponza/sunsky.xml"),
+        "sponza/sunsky_ground": str(shared / "sponza/sunsky_ground.xml"),
+        "sponza/envmap": str(shared / "sponza/envmap.xml"),
+    }
+
+
+def path_reference(scene: mi.Scene, spp: int) -> tuple[float, float]:
+    """Mean of a ``path`` image at ``spp`` and its standard error (from four independent quarters)."""
+    path = mi.load_dict({"type": "path", "max_depth": 8})
+    quarters = [float(np.mean(np.asarray(mi.render(scene, integrator=path, spp=spp // 4, seed=100 + k))))
+                for k in range(4)]
+    return float(np.mean(quarters)), float(np.std(quarters, ddof=1) / 2.0)
+
+
+def vpl_runs(scene: mi.Scene, num_vpls: int, aim_share: float, seeds: int, spp: int) -> dict:
+    means, useful, secs = [], [], []
+    for seed in range(seeds):
+        integ = mi.load_dict({"type": "vpl", "num_vpls": num_vpls, "max_depth": 8, "aim_share": aim_share})
+        t0 = time.perf_counter()
+        img = np.asarray(integ.render(scene, seed=seed, spp=spp))
+        secs.append(time.perf_counter() - t0)
+        means.append(float(img.mean()))
+        useful.append(integ.last_stats.get("vpl_useful_share", float("nan")))
+    return {"means": means, "useful_share": float(np.mean(useful)), "seconds": float(np.mean(secs))}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--resolution", default="48x27")
+    ap.add_argument("--spp", type=int, default=4, help="gather points per pixel of the vpl renders")
+    ap.add_argument("--path-spp", type=int, default=4096)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--scenes", nargs="*", default=None)
+    ap.add_argument("--quick", action="store_true", help="two scenes, 3 seeds, 20k VPLs only")
+    ap.add_argument("--no-100k", action="store_true", help="leave out the 100k-VPL rows")
+    ap.add_argument("--out", default=None, help="result name (default placement or placement_quick)")
+    args = ap.parse_args(argv)
+    set_quiet(True)
+    w, h = (int(v) for v in args.resolution.split("x"))
+    table = scenes()
+    names = args.scenes or (["window_room/sunsky", "dark_hall"] if args.quick else list(table))
+    seeds = 3 if args.quick else args.seeds
+    settings = [(20_000, 0.9), (20_000, 0.0)] + ([] if args.quick or args.no_100k else [(100_000, 0.9)])
+    out = args.out or ("placement_quick" if args.quick else "placement")
+    rows, data = [], {"resolution": [w, h], "spp": args.spp, "path_spp": args.path_spp, "seeds": seeds,
+                      "scenes": {}}
+    t_all = time.perf_counter()
+    for name in names:
+        scene = mi.load_file(table[name], resx=w, resy=h, spp=args.spp, integrator="path", max_depth=8)
+        ref, ref_se = path_reference(scene, args.path_spp)
+        entry = {"path_mean": ref, "path_stderr": ref_se, "runs": {}}
+        for num_vpls, share in settings:
+            run = vpl_runs(scene, num_vpls, share, seeds, args.spp)
+            ratio = np.asarray(run["means"]) / ref
+            run.update(ratio_mean=float(ratio.mean()), cv=float(ratio.std(ddof=1) / ratio.mean()))
+            entry["runs"][f"{num_vpls}/{share}"] = run
+            rows.append({"scene": name, "vpls": num_vpls, "aim_share": share,
+                         "ratio": run["ratio_mean"], "cv": 100 * run["cv"],
+                         "path_noise": 100 * ref_se / ref, "useful": 100 * run["useful_share"],
+                         "seconds": run["seconds"]})
+            print(f"{name:22s} {num_vpls:>7d} aim {share:.1f}: vpl/path {run['ratio_mean']:.4f}, "
+                  f"cv {100 * run['cv']:.2f} %, useful {100 * run['useful_share']:.0f} % "
+                  f"({time.perf_counter() - t_all:.0f} s)", flush=True)
+        data["scenes"][name] = entry
+        _write(out, data, rows, args, w, h, seeds, time.perf_counter() - t_all)  # after every scene
+
+
+def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: int, seconds: float) -> None:
+    data["seconds"] = seconds
+    md = (f"`vpl` (max_depth 8) against Mitsuba's `path` at {args.path_spp} spp, {w}x{h}, {args.spp} gather "
+          f"points per pixel, {seeds} seeds per row. ratio = mean over seeds of image mean / path mean; "
+          "cv = coefficient of variation of the image mean over seeds; path noise = standard error of the "
+          "path mean (four quarters); useful = share of VPLs reaching at least one of 128 sampled gather "
+          f"points. Run time {seconds / 60:.0f} min.\n\n")
+    md += md_table(rows, [("scene", "scene"), ("vpls", "VPLs"), ("aim_share", "aim_share"),
+                          ("ratio", "vpl / path"), ("cv", "cv over seeds (%)"),
+                          ("path_noise", "path noise (%)"), ("useful", "useful VPLs (%)"),
+                          ("seconds", "s per render")])
+    write_results(out, data, md)
+    _plot(rows, RESULTS / f"{out}.png")
+
+
+def _plot(rows: list[dict], out) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(r["scene"] for r in rows))
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(names)), 3.6))
+    for k, (label, key) in enumerate([("20k, aimed", (20_000, 0.9)), ("20k, scene disk", (20_000, 0.0)),
+                                      ("100k, aimed", (100_000, 0.9))]):
+        sel = [next((r for r in rows if r["scene"] == n and (r["vpls"], r["aim_share"]) == key), None)
+               for n in names]
+        x = [i + 0.25 * (k - 1) for i, r in enumerate(sel) if r]
+        y = [r["ratio"] for r in sel if r]
+        e = [r["ratio"] * r["cv"] / 100 for r in sel if r]
+        if x:
+            ax.errorbar(x, y, yerr=e, fmt="o", capsize=3, label=label)
+    ax.axhspan(0.97, 1.03, color="0.9", zorder=0)
+    ax.axhline(1.0, color="0.5", lw=0.8)
+    ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("vpl mean / path mean")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
