@@ -7,10 +7,11 @@ rules of the VPL core depend on that length scale, so both take it from the gath
 * **Aim of infinite emitters.** Particles from an env map, sun/sky, constant or directional emitter
   start on a disk perpendicular to their direction. Mitsuba's ``sample_ray`` uses a disk covering the
   whole scene's bounding sphere, so on a site plan nearly every particle lands on the ground outside.
-  :func:`lightslice_mi.vpl.sample_infinite_rays` draws the disk point from a defensive mixture instead:
-  with probability ``aim_share`` a disk covering :attr:`CameraRegion.aim_center` /
-  :attr:`CameraRegion.aim_radius`, otherwise the scene's disk, weighted by the inverse of the mixture
-  density, so the VPL estimator stays unbiased (every point of the scene's disk keeps a non-zero density).
+  :func:`lightslice_mi.vpl.sample_infinite_rays` draws the disk point instead, with probability
+  ``aim_share``, from nested disks about :attr:`CameraRegion.aim_center` (radii
+  :attr:`CameraRegion.aim_radius` x 2^k, the largest covering the scene), otherwise from the scene's
+  disk, weighted by the inverse of the mixture density, so the VPL estimator stays unbiased. It aims
+  only where the scene is much larger than the region (:data:`lightslice_mi.vpl.MIN_AIM_RATIO`).
 * **Distance clamp.** d_min = ``clamp`` x :attr:`CameraRegion.diagonal`, the diagonal of the box the
   gather points fill, not of the scene.
 

@@ -18,7 +18,8 @@ class Stream(IntEnum):
 
     DIRECT_VPLS = 1  # Cranley-Patterson rotation of the direct VPLs
     PARTICLES = 2  # particle paths; batch b uses PARTICLES + b (b < PARTICLE_BATCHES)
-    VPL_SUBSET = 7  # uniform subset of the deposited indirect VPLs (numpy, seed + 7)
+    VPL_SUBSET = 7  # numpy seed offset (default_rng(seed + 7)) of the uniform subset of indirect VPLs;
+    #                 a different generator from the PCG32 particle streams, whose tags overlap 7
     REGION = 0x2E61  # first bounces that find the camera region
     USEFULNESS = 0x05E1  # rows sampled for the VPL-usefulness diagnostic
     INITIAL_CLUSTERING = 0x1C
