@@ -6,8 +6,11 @@ Per scene, at max_depth 8: Mitsuba's ``path`` at ``--path-spp`` samples per pixe
 standard error of the image mean from four independent quarters), then the brute-force ``vpl`` image at
 20k and 100k VPLs for five seeds, with infinite-emitter particles aimed at the camera region (the
 default, ``aim_share = 0.9``) and, at 20k, emitted over the whole scene as Mitsuba's ``sample_ray`` does
-(``aim_share = 0``). Reported: the mean over seeds of (image mean / path mean), its coefficient of
-variation over seeds, and the VPL-usefulness share (:mod:`lightslice_mi.usefulness`). Writes
+(``aim_share = 0``; left out where the scene is too small to aim at all). Reported: the mean over seeds of (image mean / path mean), its coefficient of
+variation over seeds, the same for the VPL estimate alone (``mean_estimate`` of the render stats: the
+mean over gather points of the estimated row sums, without the emitters the camera sees directly, whose
+4-spp pixel noise would otherwise dominate on scenes with a visible light), and the VPL-usefulness share
+(:mod:`lightslice_mi.usefulness`). Writes
 ``results/placement.md`` / ``.json`` and ``placement.png``.
 """
 
@@ -24,6 +27,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks.common import RESULTS, ROOT, md_table, shared_scenes, write_results  # noqa: E402
 from lightslice_mi.progress import set_quiet  # noqa: E402
+from lightslice_mi.vpl import MIN_AIM_RATIO  # noqa: E402
 
 
 def scenes() -> dict[str, str]:
@@ -51,15 +55,19 @@ def path_reference(scene: mi.Scene, spp: int) -> tuple[float, float]:
 
 
 def vpl_runs(scene: mi.Scene, num_vpls: int, aim_share: float, seeds: int, spp: int) -> dict:
-    means, useful, secs = [], [], []
+    means, estimates, useful, secs = [], [], [], []
     for seed in range(seeds):
         integ = mi.load_dict({"type": "vpl", "num_vpls": num_vpls, "max_depth": 8, "aim_share": aim_share})
         t0 = time.perf_counter()
         img = np.asarray(integ.render(scene, seed=seed, spp=spp))
         secs.append(time.perf_counter() - t0)
         means.append(float(img.mean()))
+        estimates.append(integ.last_stats["mean_estimate"])
         useful.append(integ.last_stats.get("vpl_useful_share", float("nan")))
-    return {"means": means, "useful_share": float(np.mean(useful)), "seconds": float(np.mean(secs))}
+    region = integ.last_stats["region"]
+    return {"means": means, "estimates": estimates, "useful_share": float(np.mean(useful)),
+            "seconds": float(np.mean(secs)),
+            "aims": region["scene_radius"] >= MIN_AIM_RATIO * region["aim_radius"]}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -87,17 +95,25 @@ def main(argv: list[str] | None = None) -> None:
         scene = mi.load_file(table[name], resx=w, resy=h, spp=args.spp, integrator="path", max_depth=8)
         ref, ref_se = path_reference(scene, args.path_spp)
         entry = {"path_mean": ref, "path_stderr": ref_se, "runs": {}}
+        aims = True
         for num_vpls, share in settings:
+            if share == 0.0 and not aims:
+                continue  # aiming does not apply to this scene: the row would repeat the aimed one
             run = vpl_runs(scene, num_vpls, share, seeds, args.spp)
+            aims = run["aims"]
             ratio = np.asarray(run["means"]) / ref
-            run.update(ratio_mean=float(ratio.mean()), cv=float(ratio.std(ddof=1) / ratio.mean()))
+            est = np.asarray(run["estimates"])
+            run.update(ratio_mean=float(ratio.mean()), cv=float(ratio.std(ddof=1) / ratio.mean()),
+                       cv_estimate=float(est.std(ddof=1) / est.mean()) if est.mean() > 0 else float("nan"))
             entry["runs"][f"{num_vpls}/{share}"] = run
             rows.append({"scene": name, "vpls": num_vpls, "aim_share": share,
                          "ratio": run["ratio_mean"], "cv": 100 * run["cv"],
+                         "cv_estimate": 100 * run["cv_estimate"],
                          "path_noise": 100 * ref_se / ref, "useful": 100 * run["useful_share"],
                          "seconds": run["seconds"]})
             print(f"{name:22s} {num_vpls:>7d} aim {share:.1f}: vpl/path {run['ratio_mean']:.4f}, "
-                  f"cv {100 * run['cv']:.2f} %, useful {100 * run['useful_share']:.0f} % "
+                  f"cv {100 * run['cv']:.2f} % (VPL part {100 * run['cv_estimate']:.2f} %), "
+                  f"useful {100 * run['useful_share']:.0f} % "
                   f"({time.perf_counter() - t_all:.0f} s)", flush=True)
         data["scenes"][name] = entry
         _write(out, data, rows, args, w, h, seeds, time.perf_counter() - t_all)  # after every scene
@@ -107,11 +123,14 @@ def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: 
     data["seconds"] = seconds
     md = (f"`vpl` (max_depth 8) against Mitsuba's `path` at {args.path_spp} spp, {w}x{h}, {args.spp} gather "
           f"points per pixel, {seeds} seeds per row. ratio = mean over seeds of image mean / path mean; "
-          "cv = coefficient of variation of the image mean over seeds; path noise = standard error of the "
+          "cv = coefficient of variation of the image mean over seeds; cv VPL part = the same for the "
+          "mean VPL estimate over gather points (directly seen emitters left out); "
+          "path noise = standard error of the "
           "path mean (four quarters); useful = share of VPLs reaching at least one of 128 sampled gather "
           f"points. Run time {seconds / 60:.0f} min.\n\n")
     md += md_table(rows, [("scene", "scene"), ("vpls", "VPLs"), ("aim_share", "aim_share"),
                           ("ratio", "vpl / path"), ("cv", "cv over seeds (%)"),
+                          ("cv_estimate", "cv VPL part (%)"),
                           ("path_noise", "path noise (%)"), ("useful", "useful VPLs (%)"),
                           ("seconds", "s per render")])
     write_results(out, data, md)

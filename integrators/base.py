@@ -12,12 +12,14 @@ from typing import Any
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 from mitsuba.ad.integrators.common import ADIntegrator
 
 from lightslice_mi import check_variant
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.gather import sample_gather_points
 from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.metrics import channel_luminance
 from lightslice_mi.progress import Progress, warn
 from lightslice_mi.region import camera_region
 from lightslice_mi.usefulness import LOW_USEFULNESS, vpl_usefulness
@@ -157,6 +159,7 @@ class ManyLightsIntegrator(ADIntegrator):
                 stats.update(vpls=vpls.count, vpls_direct=vpls.n_direct, vpls_indirect=vpls.n_indirect,
                              light_paths=vpls.light_paths, region=region.summary(),
                              clamp_distance=A.d_min,
+                             mean_estimate=float(np.mean(channel_luminance(estimate))),
                              kernel_seconds=A.stats.seconds,
                              kernel_by_stage={k: {"elements": e, "seconds": s}
                                               for k, (e, s) in A.stats.by_stage.items()})

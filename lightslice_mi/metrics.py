@@ -21,6 +21,7 @@ __all__ = [
     "REC709",
     "all_metrics",
     "avg_relative_error",
+    "channel_luminance",
     "ciede2000",
     "error_heatmap",
     "l2_error",
@@ -50,6 +51,12 @@ def _pair(img, ref) -> tuple[np.ndarray, np.ndarray]:
 def luminance(img) -> np.ndarray:
     """Per-pixel luminance Y = 0.2126 R + 0.7152 G + 0.0722 B (Rec. 709), float64 H x W."""
     return as_rgb(img, dtype=np.float64) @ REC709
+
+
+def channel_luminance(values) -> np.ndarray:
+    """Luminance of a (channels, n) array of Dr.Jit spectra (RGB: Rec. 709 weights; mono: the channel)."""
+    v = np.asarray(values, dtype=np.float64)
+    return REC709 @ v if v.shape[0] == 3 else v[0]
 
 
 def relative_floor(ref, fraction: float = FLOOR_FRACTION) -> float:

@@ -15,7 +15,7 @@ import mitsuba as mi
 import numpy as np
 
 from .kernel import TransportMatrix
-from .metrics import REC709
+from .metrics import channel_luminance
 from .rng import Stream, numpy_rng
 
 #: Gather points sampled for the diagnostic (each costs one shadow ray per VPL).
@@ -46,8 +46,7 @@ def vpl_usefulness(A: TransportMatrix, rows: int = USEFULNESS_ROWS) -> Usefulnes
         return Usefulness(rows=0, share=0.0, power_share=0.0)
     pick = numpy_rng(0, Stream.USEFULNESS).choice(valid, size=min(rows, len(valid)), replace=False)
     hits = A.column_hits(mi.UInt32(np.sort(pick).astype(np.uint32)), STAGE) > 0
-    intensity = np.asarray(A.vpls.intensity, dtype=np.float64)  # (channels, n)
-    power = REC709 @ intensity if intensity.shape[0] == 3 else intensity[0]
+    power = channel_luminance(A.vpls.intensity)
     total = float(power.sum())
     return Usefulness(rows=len(pick), share=float(hits.mean()),
                       power_share=float(power[hits].sum() / total) if total > 0 else 0.0)
