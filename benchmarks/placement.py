@@ -6,11 +6,11 @@ Per scene, at max_depth 8: Mitsuba's ``path`` at ``--path-spp`` samples per pixe
 standard error of the image mean from four independent quarters), then the brute-force ``vpl`` image at
 20k and 100k VPLs for five seeds, with infinite-emitter particles aimed at the camera region (the
 default, ``aim_share = 0.9``) and, at 20k, emitted over the whole scene as Mitsuba's ``sample_ray`` does
-(``aim_share = 0``; left out where the scene is too small to aim at all). Reported: the mean over seeds of (image mean / path mean), its coefficient of
-variation over seeds, the same for the VPL estimate alone (``mean_estimate`` of the render stats: the
-mean over gather points of the estimated row sums, without the emitters the camera sees directly, whose
-4-spp pixel noise would otherwise dominate on scenes with a visible light), and the VPL-usefulness share
-(:mod:`lightslice_mi.usefulness`). Writes
+(``aim_share = 0``; left out where the scene is too small to aim at all). Reported: the mean over seeds
+of (image mean / path mean), its coefficient of variation over seeds, the same for the VPL estimate
+alone (``mean_estimate`` of the render stats: the mean over gather points of the estimated row sums,
+without the emitters the camera sees directly, whose 4-spp pixel noise would otherwise dominate on
+scenes with a visible light), and the VPL-usefulness share (:mod:`lightslice_mi.usefulness`). Writes
 ``results/placement.md`` / ``.json`` and ``placement.png``.
 """
 
