@@ -4,13 +4,15 @@
 
 Per scene, at max_depth 8: Mitsuba's ``path`` at ``--path-spp`` samples per pixel (its own noise: the
 standard error of the image mean from four independent quarters), then the brute-force ``vpl`` image at
-20k and 100k VPLs for five seeds, with infinite-emitter particles aimed at the camera region (the
-default, ``aim_share = 0.9``) and, at 20k, emitted over the whole scene as Mitsuba's ``sample_ray`` does
-(``aim_share = 0``; left out where the scene is too small to aim at all). Reported: the mean over seeds
-of (image mean / path mean), its coefficient of variation over seeds, the same for the VPL estimate
-alone (``mean_estimate`` of the render stats: the mean over gather points of the estimated row sums,
-without the emitters the camera sees directly, whose 4-spp pixel noise would otherwise dominate on
-scenes with a visible light), and the VPL-usefulness share (:mod:`lightslice_mi.usefulness`). Writes
+20k and 100k VPLs at the defaults (infinite-emitter particles aimed at the camera region,
+``aim_share = 0.9``; importance-driven selection among 4x candidates, ``vpl_candidates = 4``) and, at
+20k, with plain instant radiosity (``vpl_candidates = 1``) and without aiming (``aim_share = 0``; left
+out where the scene is too small to aim at all). Each row renders five seeds k twice: with render seed
+k (pixels and VPLs vary: the mean over them gives the ratio to ``path``), and with render seed 0 and
+``vpl_seed`` k (the same gather points: the coefficient of variation of the image mean then measures the
+VPL set's noise alone, without the 48x27 pixel sampling's). ``staircase2 (no glass)`` is staircase2 with
+its one dielectric mesh removed (light refracted onto diffuse surfaces is a path VPLs cannot carry).
+Also reported: the VPL-usefulness share (:mod:`lightslice_mi.usefulness`). Writes
 ``results/placement.md`` / ``.json`` and ``placement.png``.
 """
 
@@ -40,6 +42,7 @@ def scenes() -> dict[str, str]:
         "cbox": str(shared / "cbox/cbox.xml"),
         "veach-ajar": str(shared / "veach-ajar/scene.xml"),
         "staircase2": str(shared / "staircase2/scene.xml"),
+        "staircase2 (no glass)": str(shared / "staircase2/scene.xml"),
         "sponza/sunsky": str(shared / "sponza/sunsky.xml"),
         "sponza/sunsky_ground": str(shared / "sponza/sunsky_ground.xml"),
         "sponza/envmap": str(shared / "sponza/envmap.xml"),
@@ -54,10 +57,15 @@ def path_reference(scene: mi.Scene, spp: int) -> tuple[float, float]:
     return float(np.mean(quarters)), float(np.std(quarters, ddof=1) / 2.0)
 
 
-def vpl_runs(scene: mi.Scene, num_vpls: int, aim_share: float, seeds: int, spp: int) -> dict:
-    means, estimates, useful, secs = [], [], [], []
+def vpl_runs(scene: mi.Scene, num_vpls: int, aim_share: float, candidates: int, seeds: int,
+             spp: int) -> dict:
+    """``seeds`` renders with seed k (pixels and VPLs vary), then ``seeds`` with render seed 0 and
+    ``vpl_seed`` k (the same gather points, only the VPLs vary)."""
+    means, estimates, vpl_means, useful, secs = [], [], [], [], []
+    props = {"type": "vpl", "num_vpls": num_vpls, "max_depth": 8, "aim_share": aim_share,
+             "vpl_candidates": candidates}
     for seed in range(seeds):
-        integ = mi.load_dict({"type": "vpl", "num_vpls": num_vpls, "max_depth": 8, "aim_share": aim_share})
+        integ = mi.load_dict(props)
         t0 = time.perf_counter()
         img = np.asarray(integ.render(scene, seed=seed, spp=spp))
         secs.append(time.perf_counter() - t0)
@@ -65,9 +73,30 @@ def vpl_runs(scene: mi.Scene, num_vpls: int, aim_share: float, seeds: int, spp: 
         estimates.append(integ.last_stats["mean_estimate"])
         useful.append(integ.last_stats.get("vpl_useful_share", float("nan")))
     region = integ.last_stats["region"]
-    return {"means": means, "estimates": estimates, "useful_share": float(np.mean(useful)),
-            "seconds": float(np.mean(secs)),
+    for seed in range(seeds):
+        integ = mi.load_dict({**props, "vpl_seed": seed})
+        vpl_means.append(float(np.asarray(integ.render(scene, seed=0, spp=spp)).mean()))
+    return {"means": means, "estimates": estimates, "vpl_seed_means": vpl_means,
+            "useful_share": float(np.mean(useful)), "seconds": float(np.mean(secs)),
             "aims": region["scene_radius"] >= MIN_AIM_RATIO * region["aim_radius"]}
+
+
+def _without_glass(xml: str) -> str:
+    """A temporary copy of staircase2 with its one dielectric shape removed (the glass mesh)."""
+    import re
+    import tempfile
+    from pathlib import Path
+
+    src = Path(xml).read_text()
+    out = re.sub(r'<shape type="obj">(?:(?!</shape>).)*?<ref id="Glass" />\s*</shape>', "", src,
+                 flags=re.S)
+    if out == src:
+        raise SystemExit(f"{xml}: no shape referencing the Glass BSDF")
+    mi.file_resolver().append(str(Path(xml).parent))
+    tmp = tempfile.NamedTemporaryFile("w", suffix=".xml", delete=False)
+    tmp.write(out)
+    tmp.close()
+    return tmp.name
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -86,33 +115,39 @@ def main(argv: list[str] | None = None) -> None:
     table = scenes()
     names = args.scenes or (["window_room/sunsky", "dark_hall"] if args.quick else list(table))
     seeds = 3 if args.quick else args.seeds
-    settings = [(20_000, 0.9), (20_000, 0.0)] + ([] if args.quick or args.no_100k else [(100_000, 0.9)])
+    # (VPLs, aim_share, vpl_candidates): the defaults, then plain instant radiosity, then no aiming.
+    settings = [(20_000, 0.9, 4), (20_000, 0.9, 1), (20_000, 0.0, 4)] + \
+        ([] if args.quick or args.no_100k else [(100_000, 0.9, 4)])
     out = args.out or ("placement_quick" if args.quick else "placement")
     rows, data = [], {"resolution": [w, h], "spp": args.spp, "path_spp": args.path_spp, "seeds": seeds,
                       "scenes": {}}
     t_all = time.perf_counter()
     for name in names:
-        scene = mi.load_file(table[name], resx=w, resy=h, spp=args.spp, integrator="path", max_depth=8)
+        xml = _without_glass(table[name]) if name.endswith("(no glass)") else table[name]
+        scene = mi.load_file(xml, resx=w, resy=h, spp=args.spp, integrator="path", max_depth=8)
         ref, ref_se = path_reference(scene, args.path_spp)
         entry = {"path_mean": ref, "path_stderr": ref_se, "runs": {}}
         aims = True
-        for num_vpls, share in settings:
+        for num_vpls, share, cands in settings:
             if share == 0.0 and not aims:
                 continue  # aiming does not apply to this scene: the row would repeat the aimed one
-            run = vpl_runs(scene, num_vpls, share, seeds, args.spp)
+            run = vpl_runs(scene, num_vpls, share, cands, seeds, args.spp)
             aims = run["aims"]
             ratio = np.asarray(run["means"]) / ref
             est = np.asarray(run["estimates"])
+            vm = np.asarray(run["vpl_seed_means"])
             run.update(ratio_mean=float(ratio.mean()), cv=float(ratio.std(ddof=1) / ratio.mean()),
+                       cv_vpl=float(vm.std(ddof=1) / vm.mean()) if vm.mean() > 0 else float("nan"),
                        cv_estimate=float(est.std(ddof=1) / est.mean()) if est.mean() > 0 else float("nan"))
-            entry["runs"][f"{num_vpls}/{share}"] = run
-            rows.append({"scene": name, "vpls": num_vpls, "aim_share": share,
+            entry["runs"][f"{num_vpls}/{share}/{cands}"] = run
+            rows.append({"scene": name, "vpls": num_vpls, "aim_share": share, "candidates": cands,
                          "ratio": run["ratio_mean"], "cv": 100 * run["cv"],
-                         "cv_estimate": 100 * run["cv_estimate"],
+                         "cv_vpl": 100 * run["cv_vpl"],
                          "path_noise": 100 * ref_se / ref, "useful": 100 * run["useful_share"],
                          "seconds": run["seconds"]})
-            print(f"{name:22s} {num_vpls:>7d} aim {share:.1f}: vpl/path {run['ratio_mean']:.4f}, "
-                  f"cv {100 * run['cv']:.2f} % (VPL part {100 * run['cv_estimate']:.2f} %), "
+            print(f"{name:22s} {num_vpls:>7d} aim {share:.1f} cand {cands}: "
+                  f"vpl/path {run['ratio_mean']:.4f}, "
+                  f"cv {100 * run['cv']:.2f} % (VPL seeds {100 * run['cv_vpl']:.2f} %), "
                   f"useful {100 * run['useful_share']:.0f} % "
                   f"({time.perf_counter() - t_all:.0f} s)", flush=True)
         data["scenes"][name] = entry
@@ -123,14 +158,17 @@ def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: 
     data["seconds"] = seconds
     md = (f"`vpl` (max_depth 8) against Mitsuba's `path` at {args.path_spp} spp, {w}x{h}, {args.spp} gather "
           f"points per pixel, {seeds} seeds per row. ratio = mean over seeds of image mean / path mean; "
-          "cv = coefficient of variation of the image mean over seeds; cv VPL part = the same for the "
-          "mean VPL estimate over gather points (directly seen emitters left out); "
+          "cv = coefficient of variation of the image mean over seeds (pixels and VPLs vary); "
+          "cv VPL seeds = the same with the render seed fixed and `vpl_seed` varied (the same gather "
+          "points, only the VPLs vary); candidates = `vpl_candidates` (1: every generated VPL kept, "
+          "4: importance-driven selection); "
           "path noise = standard error of the "
           "path mean (four quarters); useful = share of VPLs reaching at least one of 128 sampled gather "
           f"points. Run time {seconds / 60:.0f} min.\n\n")
     md += md_table(rows, [("scene", "scene"), ("vpls", "VPLs"), ("aim_share", "aim_share"),
+                          ("candidates", "candidates"),
                           ("ratio", "vpl / path"), ("cv", "cv over seeds (%)"),
-                          ("cv_estimate", "cv VPL part (%)"),
+                          ("cv_vpl", "cv over VPL seeds (%)"),
                           ("path_noise", "path noise (%)"), ("useful", "useful VPLs (%)"),
                           ("seconds", "s per render")])
     write_results(out, data, md)
@@ -145,13 +183,14 @@ def _plot(rows: list[dict], out) -> None:
 
     names = list(dict.fromkeys(r["scene"] for r in rows))
     fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(names)), 3.6))
-    for k, (label, key) in enumerate([("20k, aimed", (20_000, 0.9)), ("20k, scene disk", (20_000, 0.0)),
-                                      ("100k, aimed", (100_000, 0.9))]):
-        sel = [next((r for r in rows if r["scene"] == n and (r["vpls"], r["aim_share"]) == key), None)
-               for n in names]
-        x = [i + 0.25 * (k - 1) for i, r in enumerate(sel) if r]
+    for k, (label, key) in enumerate([("20k", (20_000, 0.9, 4)), ("20k, all VPLs kept", (20_000, 0.9, 1)),
+                                      ("20k, scene disk", (20_000, 0.0, 4)),
+                                      ("100k", (100_000, 0.9, 4))]):
+        sel = [next((r for r in rows if r["scene"] == n
+                     and (r["vpls"], r["aim_share"], r["candidates"]) == key), None) for n in names]
+        x = [i + 0.2 * (k - 1.5) for i, r in enumerate(sel) if r]
         y = [r["ratio"] for r in sel if r]
-        e = [r["ratio"] * r["cv"] / 100 for r in sel if r]
+        e = [r["ratio"] * r["cv_vpl"] / 100 for r in sel if r]
         if x:
             ax.errorbar(x, y, yerr=e, fmt="o", capsize=3, label=label)
     ax.axhspan(0.97, 1.03, color="0.9", zorder=0)

@@ -18,6 +18,7 @@ from mitsuba.ad.integrators.common import ADIntegrator
 from lightslice_mi import check_variant
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.gather import sample_gather_points
+from lightslice_mi.importance import select_vpls
 from lightslice_mi.kernel import TransportMatrix
 from lightslice_mi.metrics import channel_luminance
 from lightslice_mi.progress import Progress, warn
@@ -81,6 +82,17 @@ class ManyLightsIntegrator(ADIntegrator):
          start on nested disks about the region the camera sees (density falling off as 1/distance^2);
          the rest start on the whole scene's disk, as in Mitsuba's ``sample_ray``; all are weighted
          by the mixture density (unbiased). 0 emits over the whole scene only. (Default: 0.9)
+     * - vpl_candidates
+       - |int|
+       - Candidate VPLs per kept VPL: ``vpl_candidates`` x ``num_vpls`` VPLs are generated and
+         ``num_vpls`` kept by their contribution to a few hundred pilot gather points, re-weighted so
+         the estimate stays unbiased (Georgiev & Slusallek 2010, :mod:`lightslice_mi.importance`).
+         1 keeps every generated VPL (plain instant radiosity). (Default: 4)
+     * - vpl_seed
+       - |int|
+       - Seed of the VPLs (generation and selection) alone; -1 uses the render's seed. Fixing the
+         render seed and varying this one shows the noise of the VPL set without the pixel sampling's.
+         (Default: -1)
     """
 
     #: XML name, used in messages.
@@ -93,6 +105,8 @@ class ManyLightsIntegrator(ADIntegrator):
         max_depth = read_prop(props, name, "max_depth", 8, int, 1, 64)
         self.clamp = read_prop(props, name, "clamp", 0.005, float, 0.0, 1.0)
         self.aim_share = read_prop(props, name, "aim_share", 0.9, float, 0.0, 1.0)
+        self.vpl_candidates = read_prop(props, name, "vpl_candidates", 4, int, 1, 64)
+        self.vpl_seed = read_prop(props, name, "vpl_seed", -1, int, -1, 2**31 - 1)
         props["max_depth"] = max_depth
         super().__init__(props)
         self.max_depth = max_depth
@@ -113,7 +127,9 @@ class ManyLightsIntegrator(ADIntegrator):
     def to_string(self) -> str:
         extra = self.describe()
         return (f"{type(self).__name__}[num_vpls = {self.num_vpls}, max_depth = {self.max_depth}, "
-                f"clamp = {self.clamp}, aim_share = {self.aim_share}{', ' + extra if extra else ''}]")
+                f"clamp = {self.clamp}, aim_share = {self.aim_share}, "
+                f"vpl_candidates = {self.vpl_candidates}, vpl_seed = {self.vpl_seed}"
+                f"{', ' + extra if extra else ''}]")
 
     def aov_names(self) -> list[str]:
         return []
@@ -149,9 +165,17 @@ class ManyLightsIntegrator(ADIntegrator):
                 progress.update("VPLs", 0.0)
                 t0 = time.perf_counter()
                 region = camera_region(scene, gp)
-                vpls = generate_vpls(scene, self.num_vpls, self.max_depth, seed, region, self.aim_share)
+                vpl_seed = seed if self.vpl_seed < 0 else self.vpl_seed
+                vpls = generate_vpls(scene, self.num_vpls * self.vpl_candidates, self.max_depth,
+                                     vpl_seed, region, self.aim_share)
                 dr.sync_thread()
                 times["vpls"] = time.perf_counter() - t0
+                if self.vpl_candidates > 1:
+                    progress.update("VPL importance", 0.0)
+                    pool = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
+                    vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed)
+                    stats.update(selection.summary(), vpl_importance_rays=pool.stats.elements)
+                    times["vpl_importance"] = selection.seconds
                 A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
                 A.progress = progress.update
                 estimate = self.solve(A, seed, stats)

@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import LightsliceError
 from .gather import GatherPoints
+from .lighttree import luminance
 from .region import camera_region
 from .vpl import VPLKind, VPLs
 
@@ -284,6 +285,21 @@ class TransportMatrix:
         dr.sync_thread()
         self.stats.add(stage, r * n, time.perf_counter() - t0)
         return np.array(hits, dtype=np.uint32)
+
+    def column_sums(self, row_idx: mi.UInt32, stage: str) -> np.ndarray:
+        """Per column j, sum over rows i in ``row_idx`` of the luminance of A(i, j) (float64, (n,))."""
+        r, n = dr.width(row_idx), self.n
+        sums = dr.zeros(mi.Float, n)
+        if r == 0 or n == 0:
+            return np.zeros(n)
+        t0 = time.perf_counter()
+        for _, i, j, _ in self._full_row_tiles(row_idx):
+            value = luminance(self.element(i, j, True))
+            dr.scatter_reduce(dr.ReduceOp.Add, sums, value, j, value > 0.0)
+            dr.eval(sums)
+        dr.sync_thread()
+        self.stats.add(stage, r * n, time.perf_counter() - t0)
+        return np.array(sums, dtype=np.float64)
 
     def _full_row_tiles(self, row_idx: mi.UInt32):
         """Tiles of at most ``chunk`` elements over rows ``row_idx`` x all n columns.

@@ -22,6 +22,8 @@ class Stream(IntEnum):
     #                 a different generator from the PCG32 particle streams, whose tags overlap 7
     REGION = 0x2E61  # first bounces that find the camera region
     USEFULNESS = 0x05E1  # rows sampled for the VPL-usefulness diagnostic
+    VPL_PILOT_ROWS = 0x9170  # pilot gather points of the importance-driven VPL selection
+    VPL_IMPORTANCE = 0x1A3C  # its accept / reject coins and the uniform subset after them
     INITIAL_CLUSTERING = 0x1C
     REFINEMENT = 0x5B1
     COUNT_SKETCH = 0xC1A5
