@@ -58,13 +58,13 @@ def path_reference(scene: mi.Scene, spp: int) -> tuple[float, float]:
 
 
 def vpl_runs(scene: mi.Scene, num_vpls: int, aim_share: float, candidates: int, seeds: int,
-             spp: int) -> dict:
-    """``seeds`` renders with seed k (pixels and VPLs vary), then ``seeds`` with render seed 0 and
-    ``vpl_seed`` k (the same gather points, only the VPLs vary)."""
+             spp: int, pixel_seeds: bool = True) -> dict:
+    """``seeds`` renders with seed k (pixels and VPLs vary; left out if not ``pixel_seeds``), then
+    ``seeds`` with render seed 0 and ``vpl_seed`` k (the same gather points, only the VPLs vary)."""
     means, estimates, vpl_means, useful, secs = [], [], [], [], []
     props = {"type": "vpl", "num_vpls": num_vpls, "max_depth": 8, "aim_share": aim_share,
              "vpl_candidates": candidates}
-    for seed in range(seeds):
+    for seed in range(seeds if pixel_seeds else 0):
         integ = mi.load_dict(props)
         t0 = time.perf_counter()
         img = np.asarray(integ.render(scene, seed=seed, spp=spp))
@@ -72,10 +72,16 @@ def vpl_runs(scene: mi.Scene, num_vpls: int, aim_share: float, candidates: int, 
         means.append(float(img.mean()))
         estimates.append(integ.last_stats["mean_estimate"])
         useful.append(integ.last_stats.get("vpl_useful_share", float("nan")))
-    region = integ.last_stats["region"]
     for seed in range(seeds):
         integ = mi.load_dict({**props, "vpl_seed": seed})
+        t0 = time.perf_counter()
         vpl_means.append(float(np.asarray(integ.render(scene, seed=0, spp=spp)).mean()))
+        if not pixel_seeds:
+            secs.append(time.perf_counter() - t0)
+            means.append(vpl_means[-1])
+            estimates.append(integ.last_stats["mean_estimate"])
+            useful.append(integ.last_stats.get("vpl_useful_share", float("nan")))
+    region = integ.last_stats["region"]
     return {"means": means, "estimates": estimates, "vpl_seed_means": vpl_means,
             "useful_share": float(np.mean(useful)), "seconds": float(np.mean(secs)),
             "aims": region["scene_radius"] >= MIN_AIM_RATIO * region["aim_radius"]}
@@ -131,12 +137,16 @@ def main(argv: list[str] | None = None) -> None:
         for num_vpls, share, cands in settings:
             if share == 0.0 and not aims:
                 continue  # aiming does not apply to this scene: the row would repeat the aimed one
-            run = vpl_runs(scene, num_vpls, share, cands, seeds, args.spp)
+            # 100k renders cost 5x: only the VPL seeds vary there (the ratio then rests on one set of
+            # gather points, whose pixel noise the 20k rows' "cv over seeds" shows)
+            pixel_seeds = num_vpls < 100_000
+            run = vpl_runs(scene, num_vpls, share, cands, seeds, args.spp, pixel_seeds)
             aims = run["aims"]
             ratio = np.asarray(run["means"]) / ref
             est = np.asarray(run["estimates"])
             vm = np.asarray(run["vpl_seed_means"])
-            run.update(ratio_mean=float(ratio.mean()), cv=float(ratio.std(ddof=1) / ratio.mean()),
+            run.update(ratio_mean=float(ratio.mean()),
+                       cv=float(ratio.std(ddof=1) / ratio.mean()) if pixel_seeds else float("nan"),
                        cv_vpl=float(vm.std(ddof=1) / vm.mean()) if vm.mean() > 0 else float("nan"),
                        cv_estimate=float(est.std(ddof=1) / est.mean()) if est.mean() > 0 else float("nan"))
             entry["runs"][f"{num_vpls}/{share}/{cands}"] = run
@@ -158,9 +168,10 @@ def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: 
     data["seconds"] = seconds
     md = (f"`vpl` (max_depth 8) against Mitsuba's `path` at {args.path_spp} spp, {w}x{h}, {args.spp} gather "
           f"points per pixel, {seeds} seeds per row. ratio = mean over seeds of image mean / path mean; "
-          "cv = coefficient of variation of the image mean over seeds (pixels and VPLs vary); "
-          "cv VPL seeds = the same with the render seed fixed and `vpl_seed` varied (the same gather "
-          "points, only the VPLs vary); candidates = `vpl_candidates` (1: every generated VPL kept, "
+          "cv = coefficient of variation of the image mean over seeds (pixels and VPLs vary; the "
+          "100k rows render only the VPL seeds, and their ratio comes from those); "
+          "cv VPL seeds = the same with the render seed fixed and `vpl_seed` varied (the same "
+          "gather points, only the VPLs vary); candidates = `vpl_candidates` (1: every generated VPL kept, "
           "4: importance-driven selection); "
           "path noise = standard error of the "
           "path mean (four quarters); useful = share of VPLs reaching at least one of 128 sampled gather "

@@ -170,10 +170,12 @@ class ManyLightsIntegrator(ADIntegrator):
                                      vpl_seed, region, self.aim_share)
                 dr.sync_thread()
                 times["vpls"] = time.perf_counter() - t0
+                useful = None
                 if self.vpl_candidates > 1:
                     progress.update("VPL importance", 0.0)
                     pool = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
                     vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed)
+                    useful = selection.usefulness
                     stats.update(selection.summary(), vpl_importance_rays=pool.stats.elements)
                     times["vpl_importance"] = selection.seconds
                 A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
@@ -189,10 +191,11 @@ class ManyLightsIntegrator(ADIntegrator):
                                               for k, (e, s) in A.stats.by_stage.items()})
                 # Integrators that know which elements they skipped report their own ray count.
                 stats.setdefault("shadow_rays", A.stats.elements)
-                t0 = time.perf_counter()
-                useful = vpl_usefulness(A)
+                if useful is None:
+                    t0 = time.perf_counter()
+                    useful = vpl_usefulness(A)
+                    times["vpl_usefulness"] = time.perf_counter() - t0
                 stats.update(useful.summary())
-                times["vpl_usefulness"] = time.perf_counter() - t0
                 if useful.rows and useful.share < LOW_USEFULNESS:
                     warn(f"{self.plugin_name}: only {100 * useful.share:.1f} % of the VPLs reach any of "
                          f"{useful.rows} sampled gather points: most light paths end where the camera "

@@ -23,6 +23,7 @@ the same seed gives the same VPLs.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, fields
 
 import drjit as dr
@@ -31,7 +32,9 @@ import numpy as np
 
 from .gather import GatherPoints
 from .kernel import TransportMatrix
+from .metrics import channel_luminance
 from .rng import Stream, numpy_rng
+from .usefulness import Usefulness
 from .vpl import VPLs
 
 #: Pilot gather points for the importance Phi_j (each costs one shadow ray per candidate).
@@ -53,6 +56,8 @@ class Selection:
     pilot_rows: int
     lit_share: float
     seconds: float
+    #: the kept VPLs' usefulness on the pilot rows (no further rays: Phi_j > 0 is A(s, j) > 0 for some s)
+    usefulness: Usefulness | None = None
 
     def summary(self) -> dict:
         return {"vpl_candidates": self.candidates, "vpl_pilot_rows": self.pilot_rows,
@@ -104,8 +109,6 @@ def subset(vpls: VPLs, keep: np.ndarray, scale: np.ndarray) -> VPLs:
 def select_vpls(candidates: TransportMatrix, n: int, seed: int,
                 pilot_rows: int = PILOT_ROWS, floor: float = FLOOR) -> tuple[VPLs, Selection]:
     """n VPLs chosen among the columns of ``candidates`` by their importance (module docstring)."""
-    import time
-
     t0 = time.perf_counter()
     vpls, gp = candidates.vpls, candidates.gp
     m = vpls.count
@@ -113,17 +116,31 @@ def select_vpls(candidates: TransportMatrix, n: int, seed: int,
         return vpls, Selection(m, m, 0, float("nan"), 0.0)
     pick = _pilot_rows(gp, pilot_rows, seed)
     phi = candidates.column_sums(mi.UInt32(pick.astype(np.uint32)), STAGE) if len(pick) else np.zeros(m)
-    p = acceptance(phi, n, floor)
-    rng = numpy_rng(seed, Stream.VPL_IMPORTANCE)
-    kept = np.flatnonzero(rng.random(m) < p)
+    kept, scale = choose(acceptance(phi, n, floor), n, numpy_rng(seed, Stream.VPL_IMPORTANCE))
+    out = subset(vpls, kept, scale)
+    lit = phi[kept] > 0
+    power = channel_luminance(out.intensity)
+    total = float(power.sum())
+    useful = Usefulness(rows=len(pick), share=float(lit.mean()) if len(kept) else 0.0,
+                        power_share=float(power[lit].sum() / total) if total > 0 else 0.0)
+    return out, Selection(candidates=m, kept=len(kept), pilot_rows=len(pick),
+                          lit_share=float(np.mean(phi > 0)), seconds=time.perf_counter() - t0,
+                          usefulness=useful if len(pick) else None)
+
+
+def choose(p: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Steps 3-4: keep candidate j with probability p_j, then at most n of them uniformly.
+
+    Returns the kept indices (sorted) and each one's intensity factor 1 / p_j (x K / n after the
+    subset), so that E[sum_kept factor_j x_j] = sum_j x_j for any x.
+    """
+    kept = np.flatnonzero(rng.random(len(p)) < p)
     scale = 1.0 / p[kept]
     if len(kept) > n:
         sub = np.sort(rng.choice(len(kept), size=n, replace=False))
         scale = scale[sub] * (len(kept) / n)
         kept = kept[sub]
-    out = subset(vpls, kept, scale)
-    return out, Selection(candidates=m, kept=len(kept), pilot_rows=len(pick),
-                          lit_share=float(np.mean(phi > 0)), seconds=time.perf_counter() - t0)
+    return kept, scale
 
 
 def _pilot_rows(gp: GatherPoints, rows: int, seed: int) -> np.ndarray:

@@ -287,15 +287,25 @@ class TransportMatrix:
         return np.array(hits, dtype=np.uint32)
 
     def column_sums(self, row_idx: mi.UInt32, stage: str) -> np.ndarray:
-        """Per column j, sum over rows i in ``row_idx`` of the luminance of A(i, j) (float64, (n,))."""
+        """Per column j, sum over rows i in ``row_idx`` of the luminance of A(i, j) (float64, (n,)).
+
+        Tiles are column-major and each column's rows are summed by one ``block_reduce``, so the sum
+        has a fixed order (atomic float adds from many threads would not be deterministic).
+        """
         r, n = dr.width(row_idx), self.n
         sums = dr.zeros(mi.Float, n)
         if r == 0 or n == 0:
             return np.zeros(n)
         t0 = time.perf_counter()
-        for _, i, j, _ in self._full_row_tiles(row_idx):
-            value = luminance(self.element(i, j, True))
-            dr.scatter_reduce(dr.ReduceOp.Add, sums, value, j, value > 0.0)
+        nk = max(1, min(n, self.chunk // r))
+        for k0 in range(0, n, nk):
+            cur_k = min(nk, n - k0)
+            idx = dr.arange(mi.UInt32, cur_k * r)
+            local_j = idx // dr.opaque(mi.UInt32, r)
+            i = dr.gather(mi.UInt32, row_idx, idx - local_j * dr.opaque(mi.UInt32, r))
+            value = luminance(self.element(i, local_j + dr.opaque(mi.UInt32, k0), True))
+            summed = dr.block_reduce(dr.ReduceOp.Add, value, r, mode="symbolic") if r > 1 else value
+            dr.scatter(sums, summed, dr.arange(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0))
             dr.eval(sums)
         dr.sync_thread()
         self.stats.add(stage, r * n, time.perf_counter() - t0)

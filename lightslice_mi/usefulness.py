@@ -4,7 +4,8 @@ A VPL that contributes to no gather point is wasted work for every integrator (a
 wasted, the few useful ones carry the image: a noisy one). The share of VPLs j with A(i, j) > 0 for at
 least one of ``USEFULNESS_ROWS`` gather points i, drawn uniformly among the valid ones, is reported in
 the render stats as ``vpl_useful_share`` (a lower bound of the share over all rows), with the same share
-of the VPLs' power (``vpl_useful_power_share``).
+of the VPLs' power (``vpl_useful_power_share``). When the VPLs were selected by importance
+(:mod:`lightslice_mi.importance`) the share is read from its pilot rows instead, at no further cost.
 """
 
 from __future__ import annotations
