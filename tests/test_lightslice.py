@@ -32,14 +32,17 @@ def test_near_full_budget_is_close_to_reference(cbox_path):
     assert metrics.avg_relative_error(img, ref) < 0.01
 
 
-@pytest.mark.parametrize("scene_name", ["cbox/cbox.xml", "sponza/sunsky.xml", "sponza/envmap.xml"])
-def test_default_error_against_reference(scene_name):
+# sponza/envmap: with importance-selected VPLs most of the 20k VPLs light the view (not 13 %), so
+# there is more to approximate than with plain instant radiosity (README, "What selection costs")
+@pytest.mark.parametrize("scene_name, bound", [("cbox/cbox.xml", 0.03), ("sponza/sunsky.xml", 0.03),
+                                               ("sponza/envmap.xml", 0.04)])
+def test_default_error_against_reference(scene_name, bound):
     scene = load(scene_name, 128, 72, 2, max_depth=8)
     img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000}, seed=0)
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 20000}, seed=0)
     err = metrics.avg_relative_error(img, ref)
     st = integ.last_stats
-    assert err <= 0.03, f"{scene_name}: LightSlice average relative error {err:.4f} ({st['slices']} slices)"
+    assert err <= bound, f"{scene_name}: LightSlice average relative error {err:.4f} ({st['slices']} slices)"
     assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
 
 

@@ -109,8 +109,12 @@ def test_near_full_budget_glossy_is_close_to_reference():
     scene = load(STAIRCASE, 32, 18, 2, max_depth=8)
     # clamp 0.01 of the gather points' box: with only 800 VPLs a shorter clamp's 1/d^2 spikes make the
     # image mean too noisy for a 1 % bound
-    common = {"num_vpls": 800, "max_depth": 8, "columns": 799, "max_slice_size": 16, "clamp": 0.01}
-    ref, _ = render(scene, {"type": "vpl", "num_vpls": 800, "max_depth": 8, "clamp": 0.01}, seed=3)
+    # and every generated VPL kept: at 800 VPLs the importance selection's re-weighted VPLs would
+    # dominate what this test compares (the selection has its own tests)
+    common = {"num_vpls": 800, "max_depth": 8, "columns": 799, "max_slice_size": 16, "clamp": 0.01,
+              "vpl_candidates": 1}
+    ref, _ = render(scene, {"type": "vpl", "num_vpls": 800, "max_depth": 8, "clamp": 0.01,
+                            "vpl_candidates": 1}, seed=3)
     img, integ = render(scene, {"type": "lightslice", "glossy_samples": 3, **common}, seed=3)
     st = integ.last_stats
     assert st["glossy_gather_points"] > 0 and st["glossy_sample_rays"] > 0 and st["lobe_gather_points"] > 0
