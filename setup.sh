@@ -28,7 +28,7 @@ root, mode = sys.argv[1], sys.argv[2]
 pkg = types.ModuleType("lightslice_mi")
 pkg.__path__ = [os.path.join(root, "lightslice_mi")]
 sys.modules["lightslice_mi"] = pkg
-from lightslice_mi._llvm import LightsliceLLVMError, select_libllvm
+from lightslice_mi.backend.llvm import LightsliceLLVMError, select_libllvm
 env = dict(os.environ)
 if mode == "system":
     env.pop("DRJIT_LIBLLVM_PATH", None)

@@ -2,7 +2,7 @@
 
 Every function takes plain numbers and numpy images (no Mitsuba objects) and writes one PNG, so the
 figures can be redrawn from saved results. Images are linear RGB H x W x 3; they are tone-mapped with
-:func:`lightslice_mi.imageio.tonemap_srgb` at one exposure per figure (:func:`auto_exposure` of the
+:func:`lightslice_mi.io.exr.tonemap_srgb` at one exposure per figure (:func:`auto_exposure` of the
 reference) so that methods are compared at the same brightness.
 """
 
@@ -20,8 +20,8 @@ matplotlib.use("Agg")  # headless: CI has no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from lightslice_mi.imageio import tonemap_srgb  # noqa: E402
-from lightslice_mi.metrics import HEATMAP_VMAX, error_heatmap, luminance  # noqa: E402
+from lightslice_mi.io.exr import tonemap_srgb  # noqa: E402
+from lightslice_mi.io.metrics import HEATMAP_VMAX, error_heatmap, luminance  # noqa: E402
 
 #: One colour and marker per method, shared by all plots.
 STYLE = {
@@ -154,7 +154,7 @@ def transport_matrix(path: Path, picture: np.ndarray, row_boundaries: Sequence[f
                      crop_slices: np.ndarray | None, caption: str) -> Path:
     """Fig. 1: a picture of A for an image crop (rows by slice, columns by global cluster).
 
-    ``picture`` is :func:`lightslice_mi.pictures.matrix_picture`'s uint8 output; ``row_boundaries``
+    ``picture`` is :func:`lightslice_mi.io.pictures.matrix_picture`'s uint8 output; ``row_boundaries``
     are picture rows where a new slice starts (drawn as lines); ``crop`` the crop's linear render.
     """
     fig = plt.figure(figsize=(12, 4.8))

@@ -19,7 +19,7 @@ import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import ROOT, md_table, write_results  # noqa: E402
-from lightslice_mi import metrics  # noqa: E402
+from lightslice_mi.io import metrics  # noqa: E402
 from lightslice_mi.progress import set_quiet  # noqa: E402
 
 SCENES = {

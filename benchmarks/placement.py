@@ -12,7 +12,7 @@ k (pixels and VPLs vary: the mean over them gives the ratio to ``path``), and wi
 ``vpl_seed`` k (the same gather points: the coefficient of variation of the image mean then measures the
 VPL set's noise alone, without the 48x27 pixel sampling's). ``staircase2 (no glass)`` is staircase2 with
 its one dielectric mesh removed (light refracted onto diffuse surfaces is a path VPLs cannot carry).
-Also reported: the VPL-usefulness share (:mod:`lightslice_mi.usefulness`). Writes
+Also reported: the VPL-usefulness share (:mod:`lightslice_mi.core.usefulness`). Writes
 ``results/placement.md`` / ``.json`` and ``placement.png``.
 """
 
@@ -28,8 +28,8 @@ import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import RESULTS, ROOT, md_table, shared_scenes, write_results  # noqa: E402
+from lightslice_mi.core.vpl import MIN_AIM_RATIO  # noqa: E402
 from lightslice_mi.progress import set_quiet  # noqa: E402
-from lightslice_mi.vpl import MIN_AIM_RATIO  # noqa: E402
 
 
 def scenes() -> dict[str, str]:

@@ -54,10 +54,10 @@ from benchmarks import figures
 from benchmarks.common import RESULTS, machine, read_cached, reference_version, shared_scenes, write_cached
 from benchmarks.common import md_table as _md_table
 from benchmarks.throughput import raw_ray_test
-from lightslice_mi import metrics
-from lightslice_mi.imageio import write_exr, write_png
-from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.pictures import matrix_picture, slice_map_picture
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.io import metrics
+from lightslice_mi.io.exr import write_exr, write_png
+from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.progress import set_quiet
 from lightslice_mi.scene import load_scene
 

@@ -8,7 +8,7 @@ the sources it runs (everything but the LightSlice-only stages), so LightSlice c
 without re-rendering the reference; ``--refs-only`` renders just the references. Reported: both times,
 the speedup, LightSlice's average relative error, its stage times, and the share of its time spent in
 ray tracing, estimated two ways: the time of its ray-tracing stages (slice sampling, reconstruction, the
-exact sums over near-specular lobes and the extra glossy samples, :mod:`lightslice_mi.lobes`)
+exact sums over near-specular lobes and the extra glossy samples, :mod:`lightslice_mi.lightslice.lobes`)
 over the total, and its shadow-ray count divided by the raw
 ``scene.ray_test`` throughput measured on the same gather points and VPLs.
 """
@@ -35,8 +35,8 @@ from benchmarks.common import (  # noqa: E402
     write_results,
 )
 from benchmarks.throughput import raw_ray_test  # noqa: E402
-from lightslice_mi import metrics  # noqa: E402
-from lightslice_mi.kernel import TransportMatrix  # noqa: E402
+from lightslice_mi.core.kernel import TransportMatrix  # noqa: E402
+from lightslice_mi.io import metrics  # noqa: E402
 from lightslice_mi.progress import set_quiet  # noqa: E402
 from lightslice_mi.scene import load_scene  # noqa: E402
 

@@ -19,10 +19,10 @@ import numpy as np
 
 import lightslice_mi  # noqa: F401  (libLLVM, variant)
 from benchmarks.common import md_table, shared_scenes, write_results  # noqa: E402
-from lightslice_mi.gather import sample_gather_points  # noqa: E402
-from lightslice_mi.kernel import TransportMatrix  # noqa: E402
+from lightslice_mi.core.gather import sample_gather_points  # noqa: E402
+from lightslice_mi.core.kernel import TransportMatrix  # noqa: E402
+from lightslice_mi.core.vpl import VPLKind, generate_vpls  # noqa: E402
 from lightslice_mi.scene import load_scene  # noqa: E402
-from lightslice_mi.vpl import VPLKind, generate_vpls  # noqa: E402
 
 SCENES = ["staircase2/scene.xml", "sponza/sunsky.xml"]
 

@@ -16,15 +16,15 @@ import numpy as np
 from mitsuba.ad.integrators.common import ADIntegrator
 
 from lightslice_mi import check_variant
+from lightslice_mi.core.gather import sample_gather_points
+from lightslice_mi.core.importance import select_vpls
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.region import camera_region
+from lightslice_mi.core.usefulness import LOW_USEFULNESS, vpl_usefulness
+from lightslice_mi.core.vpl import generate_vpls
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.gather import sample_gather_points
-from lightslice_mi.importance import select_vpls
-from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.metrics import channel_luminance
+from lightslice_mi.io.metrics import channel_luminance
 from lightslice_mi.progress import Progress, warn
-from lightslice_mi.region import camera_region
-from lightslice_mi.usefulness import LOW_USEFULNESS, vpl_usefulness
-from lightslice_mi.vpl import generate_vpls
 
 _MISSING = object()
 
@@ -66,7 +66,7 @@ class ManyLightsIntegrator(ADIntegrator):
 
      * - num_vpls
        - |int|
-       - Total number of VPLs n (direct + indirect, see :mod:`lightslice_mi.vpl`). (Default: 100000)
+       - Total number of VPLs n (direct + indirect, see :mod:`lightslice_mi.core.vpl`). (Default: 100000)
      * - max_depth
        - |int|
        - Longest path length, as in Mitsuba's ``path``: 1 = visible emitters, 2 = direct lighting.
@@ -74,7 +74,7 @@ class ManyLightsIntegrator(ADIntegrator):
      * - clamp
        - |float|
        - Distance clamp: d^2 >= (clamp x D)^2 in the geometry term, D the diagonal of the box the
-         gather points fill (what the camera sees, :mod:`lightslice_mi.region`), so a large ground
+         gather points fill (what the camera sees, :mod:`lightslice_mi.core.region`), so a large ground
          plane or sky dome around the visible part does not change it. 0 disables it. (Default: 0.005)
      * - aim_share
        - |float|
@@ -86,7 +86,7 @@ class ManyLightsIntegrator(ADIntegrator):
        - |int|
        - Candidate VPLs per kept VPL: ``vpl_candidates`` x ``num_vpls`` VPLs are generated and
          ``num_vpls`` kept by their contribution to a few hundred pilot gather points, re-weighted so
-         the estimate stays unbiased (Georgiev & Slusallek 2010, :mod:`lightslice_mi.importance`).
+         the estimate stays unbiased (Georgiev & Slusallek 2010, :mod:`lightslice_mi.core.importance`).
          1 keeps every generated VPL (plain instant radiosity). (Default: 4)
      * - vpl_seed
        - |int|

@@ -1,6 +1,6 @@
 """``<integrator type="lightcuts">``: lightcuts (Walter et al. 2005), the tree-based many-lights baseline.
 
-For every gather point i (row of A) a *cut* through the light tree (:mod:`lightslice_mi.lighttree`)
+For every gather point i (row of A) a *cut* through the light tree (:mod:`lightslice_mi.lightcuts.tree`)
 partitions the n VPLs into clusters C; the row sum is estimated as
 
     I(i) = sum_j A(i, j)  ~  sum_{C in cut} (W_C / w_rep(C)) A(i, rep(C))        (Walter eq. 2)
@@ -57,11 +57,11 @@ from typing import Any
 
 import drjit as dr
 import mitsuba as mi
-from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
 
+from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.lighttree import (
+from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.lightcuts.tree import (
     INVALID,
     LOBE_RINGS,
     DrLightTree,

@@ -8,11 +8,12 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 import numpy as np
-from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
 
-from lightslice_mi.clustering import PerSliceClusters, initial_clusters, refine_clusters
-from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.lobes import (
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
+from lightslice_mi.lightslice.clustering import PerSliceClusters, initial_clusters, refine_clusters
+from lightslice_mi.lightslice.lobes import (
     cone_candidates,
     cone_sums,
     extra_representatives,
@@ -24,8 +25,7 @@ from lightslice_mi.lobes import (
     vpl_cone_candidates,
     vpl_lobe_cones,
 )
-from lightslice_mi.pictures import matrix_picture, slice_map_picture
-from lightslice_mi.slicing import (
+from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
     Slices,
     build_slices,
@@ -38,88 +38,80 @@ from lightslice_mi.slicing import (
 class LightSliceIntegrator(ManyLightsIntegrator):
     r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
 
-    1. **Matrix slicing** (:func:`~lightslice_mi.slicing.build_slices`): gather points embedded in 6D
-       (position, normal x mean bounding-box extent / 8) and split by a kd-tree along the widest axis
-       until a slice S_i holds at most ``max_slice_size`` gather points.
-    2. **Slice sampling**: one random gather point per slice; its full row of A over all n VPLs (one
-       shadow ray each) is row i of the reduced matrix R (r x n). R includes the gather point's BSDF
-       (the authors' code leaves it out): with glossy materials the BSDF decides which VPLs matter, and
-       the global norms ||R_j|| that choose representatives then follow the actual contributions.
-    3. **Initial light clustering** (:func:`~lightslice_mi.clustering.initial_clusters`): columns of R
-       clustered with the cost of eqs. (1)-(2), d(p, q) = ||R_p|| ||R_q|| ||R̄_p - R̄_q||^2, by Hasan et
-       al.'s multi-set sampling into ``initial_fraction`` x ``columns`` clusters C_k^R.
-    4. **Per-slice refinement** (:func:`~lightslice_mi.clustering.refine_clusters`): per slice the local
-       matrix L_i (rows of S_i and its ``neighbors`` nearest slices); the highest-cost cluster is split
-       until the slice has ``columns`` clusters C_k^{L_i}; all slices in lock step. The columns of L_i
-       are clustered by their luminance (k+1 coordinates instead of 3(k+1) RGB ones): measured 25-45 %
-       less refinement time for 0.92x-1.08x the error (320x180, 2 spp: sunsky 1.74 -> 1.88 %,
-       veach-ajar 0.94 -> 0.99 %, envmap 2.58 -> 2.58 %, staircase2 12.4 -> 11.4 %).
-    5. **Per-slice reconstruction**: s = spp representatives per cluster C_k^{L_i}, drawn with
-       probability p_j proportional to (1 - a) ||R_j|| / sum ||R|| + a ||L_j^i|| / sum ||L^i||, a =
-       ``local_share``, with weight 1 / p_j (the paper: a = 0, global norm ||R_j||, weight
-       (sum_{p in C} ||R_p||) / ||R_j||); sample t of a pixel uses representative t, and only the
-       slice's own rows of each representative column are traced. The local norm follows the rows the
-       slice's gather points resemble, so a VPL that is bright only far away (a highlight or an
-       unclamped 1/d^2 peak in some other slice's row) is no longer drawn often for this slice; the
-       global part keeps every column with ||R_j|| > 0 drawable, so the estimate stays unbiased.
-       Measured at 320x180, 2 spp, 100k VPLs (average relative error, a = 0 -> 0.8): sponza/sunsky
-       3.82 -> 1.74 %, veach-ajar 1.86 -> 0.94 %, sponza/envmap 3.13 -> 2.58 %, staircase2
-       14.7 -> 12.4 % (a = 0.5: 2.01, 1.28, 2.39, 10.1 %), at no measurable cost in time.
+    1. **Matrix slicing** (:func:`~lightslice_mi.lightslice.slicing.build_slices`): gather points
+       embedded in 6D (position, normal x mean bounding-box extent / 8), split by a kd-tree along the
+       widest axis until a slice S_i holds at most ``max_slice_size`` gather points.
+    2. **Slice sampling**: one random gather point per slice; its full row of A over all n VPLs is row
+       i of the reduced matrix R (r x n). R includes the gather point's BSDF (the authors' code leaves
+       it out), so that on glossy materials the norms ||R_j|| follow the actual contributions.
+    3. **Initial light clustering** (:func:`~lightslice_mi.lightslice.clustering.initial_clusters`):
+       the columns of R clustered with the cost of eqs. (1)-(2),
+       d(p, q) = ||R_p|| ||R_q|| ||R̄_p - R̄_q||^2, by Hasan et al.'s multi-set sampling into
+       ``initial_fraction`` x ``columns`` clusters C_k^R.
+    4. **Per-slice refinement** (:func:`~lightslice_mi.lightslice.clustering.refine_clusters`): per
+       slice the local matrix L_i (rows of S_i and of its ``neighbors`` nearest slices); the
+       highest-cost cluster is split until the slice has ``columns`` clusters C_k^{L_i}, all slices in
+       lock step. With enough rows the columns of L_i are clustered by their luminance (k+1
+       coordinates instead of 3(k+1)).
+    5. **Per-slice reconstruction**: spp representatives per cluster C_k^{L_i}, drawn with probability
+       p_j proportional to (1 - a) ||R_j|| / sum ||R|| + a ||L_j^i|| / sum ||L^i||, a = ``local_share``,
+       weight 1 / p_j (the paper: a = 0, weight (sum_{p in C} ||R_p||) / ||R_j||); sample t of a pixel
+       uses representative t, and only the slice's own rows of each representative column are traced.
+       The local norm follows the rows the slice's gather points resemble, so a VPL that is bright only
+       in some other slice's row is not drawn often here; the global part keeps every column with
+       ||R_j|| > 0 drawable, so the estimate stays unbiased.
 
-    Near-specular gather points (``lobes``, :mod:`~lightslice_mi.lobes`; not in the paper, whose
-    section 5 names glossy materials as LightSlice's limitation): where a gather point's BSDF has a
-    narrow lobe (e.g. staircase2's polished floor, roughness 0.01), the VPLs inside a cone K_i about
-    its mirror direction are summed exactly, and LightSlice estimates the rest of the row: R's rows
-    are masked by their gather point's cone after slice sampling, and a representative inside K_i
-    contributes nothing. The same holds transposed: gather points inside the emission-lobe cone of a
-    glossy VPL (one on the polished floor) are summed exactly for that VPL, and masked likewise.
-    Glossy gather points whose lobe is too wide for a cone (staircase2's wood
-    and metal, roughness 0.1) average ``glossy_samples`` = K independent representatives per cluster
-    instead of one (K times fewer variance there, K - 1 extra shadow rays per cluster). Measured on
-    staircase2 at 320x180, 4 spp, 100k VPLs (average relative error against ``vpl``): 9.27 % without
-    either; lobes: 3.73 % (the floor's pixels 19 -> 1.0 %) for about 104M exact elements (16-19 s);
-    + K = 2 / 4 / 8: 3.41 / 3.16 / 3.05 % for 1.5 / 3.8 / 9.1 s more; + the VPL-side cones (K = 4):
-    2.57 % for 0.9 s more (6M pairs). Lambertian scenes have none of these and render exactly as
-    without.
+    Near-specular gather points (``lobes``, :mod:`~lightslice_mi.lightslice.lobes`; not in the paper,
+    whose section 5 names glossy materials as LightSlice's limit): where a gather point's BSDF has a
+    narrow lobe, the VPLs inside a cone K_i about its mirror direction are summed exactly and
+    LightSlice estimates the rest of the row (R's rows are masked by their gather point's cone, and a
+    representative inside K_i contributes nothing). The same holds transposed for the gather points
+    inside the emission-lobe cone of a glossy VPL. Glossy gather points whose lobe is too wide for a
+    cone average ``glossy_samples`` independent representatives per cluster instead of one.
+    Lambertian scenes have none of these and render as without. The measurements behind each default
+    are in ``docs/design.md``.
 
     .. pluginparameters::
 
-     * - num_vpls, max_depth, clamp, aim_share
+     * - num_vpls, max_depth, clamp, aim_share, vpl_candidates, vpl_seed
        - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
      * - columns
        - |int|
-       - Cluster budget per slice (representative columns per slice); the paper uses 400. Measured at
-         320x180, 4 spp, 100k VPLs with automatic slices (average relative error, time): sponza/sunsky
-         400 -> 1.89 %, 16.2 s; 500 -> 1.70 %, 17.6 s; veach-ajar 400 -> 1.18 %, 10.9 s; 500 -> 0.93 %,
-         12.2 s. (Default: 500)
+       - Cluster budget per slice (representative columns per slice); the paper uses 400.
+         (Default: 500)
      * - max_slice_size
        - |int|
        - Largest number of gather points in one slice; 0 = automatic, max(64, m / 300) for m gather
-         points (the authors' rule), i.e. about 300-600 slices. Measured at 320x180, 4 spp, 100k VPLs,
-         400 columns: slices of <= 450 / 768 / 900 gather points give sponza/sunsky 1.35 / 1.89 /
-         1.92 % in 22.2 / 16.2 / 15.4 s and veach-ajar 0.90 / 1.18 / 1.49 % in 13.9 / 10.9 / 10.1 s:
-         fewer, larger slices trade a little accuracy for less slice sampling and refinement (at 500
-         columns, m / 300 slices: 0.93 % in 12.2 s on veach-ajar, 1.70 % in 17.6 s on sunsky).
-         (Default: 0)
+         points (the authors' rule), i.e. about 300 slices. (Default: 0)
      * - neighbors
        - |int|
        - Neighbouring slices whose rows join L_i. (Default: 8)
      * - initial_fraction
        - |float|
-       - Initial (global) clusters as a fraction of ``columns``. (Default: 0.3)
+       - Initial (global) clusters as a fraction of ``columns``, in (0, 1]. (Default: 0.3)
      * - local_share
        - |float|
        - Share of a representative's draw probability that follows its local norm ||L_j^i|| instead of
-         the global ||R_j|| (0 = the paper's global norm; see step 5). In [0, 1). (Default: 0.8)
+         the global ||R_j|| (0 = the paper's global norm; see step 5), in [0, 1). (Default: 0.8)
      * - lobes
        - |bool|
        - Sum the VPLs inside near-specular lobes of gather points, and the gather points inside those
-         of VPLs, exactly (see above); false = the paper's pipeline.
-         (Default: true)
+         of VPLs, exactly (see above); false = the paper's pipeline. (Default: true)
      * - glossy_samples
        - |int|
        - Representatives per cluster averaged by glossy gather points without a lobe cone (see
          above); 1 = one, as in the paper. In [1, 64]. (Default: 4)
+
+    .. tabs::
+
+        .. code-tab:: python
+
+            import lightslice_mi  # registers the plugins
+            import mitsuba as mi
+
+            scene = mi.load_file("scene.xml")
+            integrator = mi.load_dict({"type": "lightslice", "num_vpls": 300_000, "columns": 500})
+            image = mi.render(scene, integrator=integrator, spp=4)
     """
 
     plugin_name = "lightslice"

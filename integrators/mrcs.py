@@ -9,11 +9,15 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 import numpy as np
-from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
 
-from lightslice_mi.clustering import initial_clusters, select_representatives_global, split_clusters_global
-from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.pictures import matrix_picture
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.io.pictures import matrix_picture
+from lightslice_mi.lightslice.clustering import (
+    initial_clusters,
+    select_representatives_global,
+    split_clusters_global,
+)
 
 
 def stratified_rows(gp_grid: tuple[int, int], spp: int, rows: int, seed: int) -> np.ndarray:

@@ -5,9 +5,9 @@ from __future__ import annotations
 from typing import Any
 
 import mitsuba as mi
-from lightslice_mi.integrators.base import ManyLightsIntegrator
 
-from lightslice_mi.kernel import TransportMatrix
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.integrators.base import ManyLightsIntegrator
 
 
 class VPLIntegrator(ManyLightsIntegrator):

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import importlib
 
-from ._llvm import LightsliceLLVMError, select_libllvm
+from lightslice_mi.backend.llvm import LightsliceLLVMError, select_libllvm
 
 try:
     select_libllvm()

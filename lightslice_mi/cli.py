@@ -42,7 +42,7 @@ def _positive(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .compare import add_compare_arguments
+    from lightslice_mi.io.compare import add_compare_arguments
 
     parser = argparse.ArgumentParser(prog="lightslice", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -79,7 +79,8 @@ def render_command(args: argparse.Namespace) -> int:
     import mitsuba as mi
     import numpy as np
 
-    from .imageio import tonemap_srgb, write_exr, write_png
+    from lightslice_mi.io.exr import tonemap_srgb, write_exr, write_png
+
     from .progress import set_quiet
     from .scene import DEFAULT_SCENE, load_scene, make_integrator
 
@@ -130,7 +131,7 @@ def render_command(args: argparse.Namespace) -> int:
 
 
 def _write_picture(integrator: Any, method: str, path: str) -> None:
-    from .imageio import write_png
+    from lightslice_mi.io.exr import write_png
 
     fn = getattr(integrator, method, None)
     if fn is None:
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "render":
             return render_command(args)
-        from .compare import main_compare
+        from lightslice_mi.io.compare import main_compare
 
         return main_compare(args)
     except LightsliceError as exc:

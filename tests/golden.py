@@ -33,7 +33,7 @@ def main() -> None:
     sys.path.insert(0, str(HERE))
     from conftest import load
 
-    from lightslice_mi.imageio import write_exr
+    from lightslice_mi.io.exr import write_exr
     from lightslice_mi.progress import set_quiet
 
     set_quiet(True)

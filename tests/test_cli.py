@@ -13,7 +13,7 @@ import pytest
 from conftest import CBOX, ROOT, SCENES, load, render
 
 from lightslice_mi import LightsliceError
-from lightslice_mi.imageio import read_exr
+from lightslice_mi.io.exr import read_exr
 
 
 def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:

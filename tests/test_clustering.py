@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import lightslice_mi  # noqa: F401  (selects libLLVM before drjit is used)
-from lightslice_mi import clustering as CL
-from lightslice_mi import metrics
-from lightslice_mi import slicing as SL
 from lightslice_mi.errors import LightsliceError
+from lightslice_mi.io import metrics
+from lightslice_mi.lightslice import clustering as CL
+from lightslice_mi.lightslice import slicing as SL
 
 mi.set_variant("llvm_ad_rgb")
 

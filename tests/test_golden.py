@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import load
 
-from lightslice_mi.imageio import read_exr
+from lightslice_mi.io.exr import read_exr
 
 #: Run-to-run differences (float sums in a different order on several threads) are ~2e-7 of the peak.
 TOLERANCE = 1e-6

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import ROOT, load, render
 
+from lightslice_mi.core.importance import FLOOR, MARGIN_SIGMAS, acceptance, choose
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.importance import FLOOR, MARGIN_SIGMAS, acceptance, choose
 
 WINDOW_ENVMAP = ROOT / "scenes" / "window_room" / "envmap.xml"
 

@@ -1,4 +1,4 @@
-"""Lightcuts: light tree (lightslice_mi.lighttree) and the ``lightcuts`` integrator.
+"""Lightcuts: light tree (lightslice_mi.lightcuts.tree) and the ``lightcuts`` integrator.
 
 Every image is compared with the brute-force ``vpl`` integrator rendered from the *same loaded scene*
 and seed: Mitsuba may order a scene's emitters differently from one load to the next, which changes
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import lightslice_mi  # noqa: F401  (LLVM, variant, plugin registration)
-from lightslice_mi import lighttree as lt
+from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.vpl import VPLKind
+from lightslice_mi.lightcuts import tree as lt
 
 SCENES = "/work/shared/scenes"
 CBOX = f"{SCENES}/cbox/cbox.xml"
@@ -264,11 +264,10 @@ def test_build_speed_and_size():
 
 def test_bounds_are_conservative_for_diffuse_cornell_box(cbox):
     """node bound >= exact unshadowed cluster sum, for every node and a few gather points."""
+    from lightslice_mi.core.gather import sample_gather_points
+    from lightslice_mi.core.kernel import TransportMatrix
+    from lightslice_mi.core.vpl import generate_vpls
     from lightslice_mi.integrators.lightcuts import Receivers, node_bound
-
-    from lightslice_mi.gather import sample_gather_points
-    from lightslice_mi.kernel import TransportMatrix
-    from lightslice_mi.vpl import generate_vpls
 
     scene, _ = cbox
     integ = lightcuts(num_vpls=1000, max_depth=3)

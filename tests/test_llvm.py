@@ -1,6 +1,6 @@
 """libLLVM selection (lightslice_mi/_llvm.py), tested without importing drjit.
 
-``lightslice_mi._llvm`` is loaded under a stub ``lightslice_mi`` package so that the real
+``lightslice_mi.backend.llvm`` is loaded under a stub ``lightslice_mi`` package so that the real
 ``lightslice_mi/__init__.py`` (which imports drjit) does not run. Most tests use fake files in temporary
 directories; tests that need the machine's real libLLVM 14 / 19 skip when those are not installed.
 """
@@ -29,7 +29,7 @@ _PRELUDE = textwrap.dedent(
     pkg = types.ModuleType("lightslice_mi")
     pkg.__path__ = [{str(ROOT / "lightslice_mi")!r}]
     sys.modules["lightslice_mi"] = pkg
-    from lightslice_mi._llvm import select_libllvm
+    from lightslice_mi.backend.llvm import select_libllvm
     """
 )
 
@@ -44,7 +44,7 @@ def llvm():
     pkg.__path__ = [str(ROOT / "lightslice_mi")]
     sys.modules["lightslice_mi"] = pkg
     try:
-        import lightslice_mi._llvm as mod
+        import lightslice_mi.backend.llvm as mod
 
         # other test modules import drjit into this process; these tests exercise the normal path
         mod._drjit_imported = lambda: False

@@ -1,4 +1,4 @@
-"""Near-specular lobes summed exactly (lightslice_mi.lobes): the split of the row sums is exact and
+"""Near-specular lobes summed exactly (lightslice_mi.lightslice.lobes): the split of the row sums is exact and
 lowers LightSlice's error on a glossy scene."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import mitsuba as mi
 import numpy as np
 from conftest import load, render
 
-from lightslice_mi import metrics
-from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.lobes import (
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.io import metrics
+from lightslice_mi.lightslice.lobes import (
     cone_candidates,
     cone_sums,
     in_cone,

@@ -1,4 +1,4 @@
-"""Image metrics, EXR/PNG I/O and the compare command (lightslice_mi.metrics / imageio / compare)."""
+"""Image metrics, EXR/PNG I/O and the compare command (lightslice_mi.io.metrics / imageio / compare)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from lightslice_mi import compare as cmp
-from lightslice_mi import imageio, metrics
 from lightslice_mi.errors import LightsliceError
+from lightslice_mi.io import compare as cmp
+from lightslice_mi.io import exr as imageio
+from lightslice_mi.io import metrics
 
 
 @pytest.fixture

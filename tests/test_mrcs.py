@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import load, render
 
-from lightslice_mi import metrics
+from lightslice_mi.io import metrics
 
 
 def test_all_columns_reproduce_reference(cbox_path):

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import ROOT, load, render, render_mitsuba
 
-from lightslice_mi import metrics
+from lightslice_mi.core.region import CameraRegion, scene_region
+from lightslice_mi.core.vpl import Aim, sample_infinite_rays
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.region import CameraRegion, scene_region
-from lightslice_mi.vpl import Aim, sample_infinite_rays
+from lightslice_mi.io import metrics
 
 WINDOW_SUNSKY = ROOT / "scenes" / "window_room" / "sunsky.xml"
 

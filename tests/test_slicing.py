@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import lightslice_mi  # noqa: F401  (selects libLLVM before drjit is used)
-from lightslice_mi import slicing as S
 from lightslice_mi.errors import LightsliceError
+from lightslice_mi.lightslice import slicing as S
 
 mi.set_variant("llvm_ad_rgb")
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import load, render, render_mitsuba
 
-from lightslice_mi import metrics
+from lightslice_mi.io import metrics
 
 
 @pytest.fixture(scope="module")

@@ -33,8 +33,8 @@ class GatherPoints:
         spp: samples (gather points) per pixel.
         grid: (width, height) of the pixel grid the gather points cover (gather point i belongs to
             pixel i // spp, row-major), the film's crop plus its border if it samples the border.
-        region: the :class:`~lightslice_mi.region.CameraRegion` of these points, once computed
-            (:func:`lightslice_mi.region.camera_region`).
+        region: the :class:`~lightslice_mi.core.region.CameraRegion` of these points, once computed
+            (:func:`lightslice_mi.core.region.camera_region`).
     """
 
     si: mi.SurfaceInteraction3f

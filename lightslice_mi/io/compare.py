@@ -16,9 +16,9 @@ import os
 import sys
 from pathlib import Path
 
-from .errors import LightsliceError
-from .imageio import read_image, write_png
-from .metrics import HEATMAP_VMAX, all_metrics, error_heatmap, relative_error_map
+from lightslice_mi.errors import LightsliceError
+from lightslice_mi.io.exr import read_image, write_png
+from lightslice_mi.io.metrics import HEATMAP_VMAX, all_metrics, error_heatmap, relative_error_map
 
 __all__ = ["add_compare_arguments", "compare", "default_heatmap_path", "main_compare"]
 
@@ -102,7 +102,7 @@ def main_compare(args: argparse.Namespace) -> int:
 
 
 def _main(argv: list[str] | None = None) -> int:
-    """``python -m lightslice_mi.compare IMAGE REF`` (same as ``lightslice compare``)."""
+    """``python -m lightslice_mi.io.compare IMAGE REF`` (same as ``lightslice compare``)."""
     parser = add_compare_arguments(argparse.ArgumentParser(prog="lightslice compare"))
     args = parser.parse_args(argv)
     try:

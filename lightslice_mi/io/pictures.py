@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .gather import GatherPoints
-from .slicing import slice_map_colors
+from lightslice_mi.core.gather import GatherPoints
+from lightslice_mi.lightslice.slicing import slice_map_colors
 
 
 def slice_map_picture(slice_id, gp: GatherPoints) -> np.ndarray:

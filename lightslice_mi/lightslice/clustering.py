@@ -54,10 +54,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .errors import LightsliceError
-from .metrics import REC709
-from .rng import Stream, numpy_rng
-from .slicing import segment_ids
+from lightslice_mi.core.rng import Stream, numpy_rng
+from lightslice_mi.errors import LightsliceError
+from lightslice_mi.io.metrics import REC709
+from lightslice_mi.lightslice.slicing import segment_ids
 
 #: Number of bins along the projection line when searching the best cut of a split.
 DEFAULT_BINS = 32
@@ -1380,7 +1380,8 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
 
     Args:
         R: reduced matrix (r, n, 3).
-        neighbors: (r, k) int array of neighbour slices (see :func:`lightslice_mi.slicing.neighbors`).
+        neighbors: (r, k) int array of neighbour slices
+            (see :func:`lightslice_mi.lightslice.slicing.neighbors`).
         assign: (n,) global cluster ids 0..c-1 (from :func:`initial_clusters`).
         num_clusters_per_slice: budget of clusters with a representative per slice.
         seed: random seed (results do not depend on ``batch_slices``).

@@ -23,8 +23,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .errors import LightsliceError
-from .rng import Stream, numpy_rng
+from lightslice_mi.core.rng import Stream, numpy_rng
+from lightslice_mi.errors import LightsliceError
 
 #: Slice id of gather points that belong to no slice (their camera ray hit nothing).
 INVALID_SLICE = 0xFFFFFFFF

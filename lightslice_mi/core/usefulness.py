@@ -5,7 +5,7 @@ wasted, the few useful ones carry the image: a noisy one). The share of VPLs j w
 least one of ``USEFULNESS_ROWS`` gather points i, drawn uniformly among the valid ones, is reported in
 the render stats as ``vpl_useful_share`` (a lower bound of the share over all rows), with the same share
 of the VPLs' power (``vpl_useful_power_share``). When the VPLs were selected by importance
-(:mod:`lightslice_mi.importance`) the share is read from its pilot rows instead, at no further cost.
+(:mod:`lightslice_mi.core.importance`) the share is read from its pilot rows instead, at no further cost.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import mitsuba as mi
 import numpy as np
 
-from .kernel import TransportMatrix
-from .metrics import channel_luminance
-from .rng import Stream, numpy_rng
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.rng import Stream, numpy_rng
+from lightslice_mi.io.metrics import channel_luminance
 
 #: Gather points sampled for the diagnostic (each costs one shadow ray per VPL).
 USEFULNESS_ROWS = 128

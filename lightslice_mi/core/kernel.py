@@ -4,8 +4,8 @@
 
 with beta_i the camera-path weight of gather point i, f_i its BSDF (Mitsuba's ``eval`` includes the
 cosine), G the clamped geometry term 1 / max(d^2, d_min^2) (1 for directional VPLs), E_j the VPL's
-emission towards the gather point (:class:`~lightslice_mi.vpl.VPLKind`) and V a shadow ray.
-d_min = ``clamp`` x the diagonal of the box the gather points fill (:mod:`lightslice_mi.region`), so the
+emission towards the gather point (:class:`~lightslice_mi.core.vpl.VPLKind`) and V a shadow ray.
+d_min = ``clamp`` x the diagonal of the box the gather points fill (:mod:`lightslice_mi.core.region`), so the
 clamp means the same length inside a room whether or not a large site or sky dome surrounds it: clamping
 bounds the 1/d^2 spike next to VPLs at the price of some lost energy in corners.
 
@@ -25,11 +25,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .errors import LightsliceError
-from .gather import GatherPoints
-from .lighttree import luminance
-from .region import camera_region
-from .vpl import VPLKind, VPLs
+from lightslice_mi.core.gather import GatherPoints
+from lightslice_mi.core.region import camera_region
+from lightslice_mi.core.vpl import VPLKind, VPLs
+from lightslice_mi.errors import LightsliceError
+from lightslice_mi.lightcuts.tree import luminance
 
 #: Default number of matrix elements per fused kernel launch.
 DEFAULT_CHUNK = 1 << 23
@@ -68,7 +68,7 @@ class TransportMatrix:
         gp: gather points (rows).
         vpls: virtual point lights (columns).
         clamp: distance clamp as a fraction of the camera region's diagonal
-            (:attr:`lightslice_mi.region.CameraRegion.diagonal`).
+            (:attr:`lightslice_mi.core.region.CameraRegion.diagonal`).
         max_depth: longest path length; elements whose path would be longer are zero.
         chunk: elements per fused kernel launch.
     """

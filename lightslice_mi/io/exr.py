@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import LightsliceError
+from lightslice_mi.errors import LightsliceError
 
 __all__ = [
     "as_rgb",

@@ -4,7 +4,7 @@ Instant radiosity spends a VPL on every light-path vertex, wherever the camera l
 Slusallek ("Simple and robust iterative importance sampling of virtual point lights", 2010) keep the
 VPLs that matter to the image and re-weight them so that the estimator stays unbiased. Here:
 
-1. **Candidates.** ``candidates`` x n VPLs from :func:`lightslice_mi.vpl.generate_vpls` (an unbiased
+1. **Candidates.** ``candidates`` x n VPLs from :func:`lightslice_mi.core.vpl.generate_vpls` (an unbiased
    VPL set of M columns: the transport matrix A' of M columns has E[row sums of A'] = the image).
 2. **Importance.** Phi_j = sum over P pilot gather points s of Y(A'(s, j)), the luminance of VPL j's
    contribution to them, shadow rays included (``PILOT_ROWS`` rows, uniform among valid gather points).
@@ -30,12 +30,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .gather import GatherPoints
-from .kernel import TransportMatrix
-from .metrics import channel_luminance
-from .rng import Stream, numpy_rng
-from .usefulness import Usefulness
-from .vpl import VPLs
+from lightslice_mi.core.gather import GatherPoints
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.rng import Stream, numpy_rng
+from lightslice_mi.core.usefulness import Usefulness
+from lightslice_mi.core.vpl import VPLs
+from lightslice_mi.io.metrics import channel_luminance
 
 #: Pilot gather points for the importance Phi_j (each costs one shadow ray per candidate).
 PILOT_ROWS = 256

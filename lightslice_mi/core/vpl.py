@@ -38,9 +38,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .gather import lambertian_probe
-from .region import CameraRegion
-from .rng import PARTICLE_BATCHES, Stream, pcg32
+from lightslice_mi.core.gather import lambertian_probe
+from lightslice_mi.core.region import CameraRegion
+from lightslice_mi.core.rng import PARTICLE_BATCHES, Stream, pcg32
 
 
 class VPLKind:
@@ -66,7 +66,7 @@ class VPLs:
         bsdf: BSDF of INDIRECT VPLs (null otherwise).
         emitter: emitter of POINT VPLs (null otherwise).
         lambert, f0: INDIRECT VPL whose BSDF is Lambertian, with its response (importance mode); see
-            :func:`lightslice_mi.gather.lambertian_probe`.
+            :func:`lightslice_mi.core.gather.lambertian_probe`.
     """
 
     kind: mi.UInt32
@@ -116,7 +116,7 @@ def _emitter_kind(emitter: mi.Emitter) -> int:
         return VPLKind.POINT
     if flags & mi.EmitterFlags.Surface:
         return VPLKind.SURFACE
-    from .errors import LightsliceError
+    from lightslice_mi.errors import LightsliceError
 
     raise LightsliceError(f"unsupported emitter type: {emitter} (flags {int(flags)})")
 
@@ -252,7 +252,7 @@ MIN_AIM_RATIO = 4.0
 
 @dataclass(frozen=True)
 class Aim:
-    """Where particles from infinite emitters start (:mod:`lightslice_mi.region`).
+    """Where particles from infinite emitters start (:mod:`lightslice_mi.core.region`).
 
     Disk points are drawn, with probability ``share``, from ``levels`` nested disks about ``center``
     (the camera region's sphere projected along the particle's direction) of radii ``radius`` x 2^k,
@@ -462,7 +462,7 @@ def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int,
     aim = Aim.of(region, aim_share)
     table = emitter_table(scene, aim=aim)
     if not (table.power > 0).any():
-        from .progress import warn
+        from lightslice_mi.progress import warn
 
         warn("the scene's emitters emit no power: the image is black")
     parts = [sample_direct_vpls(scene, table, n_direct, seed)]

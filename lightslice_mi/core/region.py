@@ -7,11 +7,11 @@ rules of the VPL core depend on that length scale, so both take it from the gath
 * **Aim of infinite emitters.** Particles from an env map, sun/sky, constant or directional emitter
   start on a disk perpendicular to their direction. Mitsuba's ``sample_ray`` uses a disk covering the
   whole scene's bounding sphere, so on a site plan nearly every particle lands on the ground outside.
-  :func:`lightslice_mi.vpl.sample_infinite_rays` draws the disk point instead, with probability
+  :func:`lightslice_mi.core.vpl.sample_infinite_rays` draws the disk point instead, with probability
   ``aim_share``, from nested disks about :attr:`CameraRegion.aim_center` (radii
   :attr:`CameraRegion.aim_radius` x 2^k, the largest covering the scene), otherwise from the scene's
   disk, weighted by the inverse of the mixture density, so the VPL estimator stays unbiased. It aims
-  only where the scene is much larger than the region (:data:`lightslice_mi.vpl.MIN_AIM_RATIO`).
+  only where the scene is much larger than the region (:data:`lightslice_mi.core.vpl.MIN_AIM_RATIO`).
 * **Distance clamp.** d_min = ``clamp`` x :attr:`CameraRegion.diagonal`, the diagonal of the box the
   gather points fill, not of the scene.
 
@@ -30,8 +30,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .gather import GatherPoints
-from .rng import Stream, pcg32
+from lightslice_mi.core.gather import GatherPoints
+from lightslice_mi.core.rng import Stream, pcg32
 
 #: Gather points sampled to find the region (and the bounce rays traced from them).
 REGION_SAMPLES = 1 << 16

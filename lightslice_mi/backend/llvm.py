@@ -25,7 +25,7 @@ import sys
 import warnings
 from collections.abc import Iterable, MutableMapping, Sequence
 
-from .errors import LightsliceError
+from lightslice_mi.errors import LightsliceError
 
 __all__ = [
     "MIN_MAJOR",

@@ -1,7 +1,7 @@
 """Light trees for lightcuts (Walter et al. 2005, section 4): cluster hierarchies over the columns of A.
 
 The n VPLs (columns of A) are organised in separate trees, as in the paper: one for *oriented* lights
-(:class:`~lightslice_mi.vpl.VPLKind` ``SURFACE``, ``INDIRECT`` and ``POINT``, clustered by position,
+(:class:`~lightslice_mi.core.vpl.VPLKind` ``SURFACE``, ``INDIRECT`` and ``POINT``, clustered by position,
 orientation and glossy-lobe direction) and one for ``DIRECTIONAL`` lights (clustered by direction);
 optionally (``split_glossy``) a third one for glossy VPLs. A node C is a cluster of VPLs and stores what
 the refinement needs to estimate and bound its contribution to a gather point i
@@ -41,7 +41,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .vpl import VPLKind, VPLs
+from lightslice_mi.core.vpl import VPLKind, VPLs
 
 #: Marker of "no child" in the Dr.Jit copy of the tree.
 INVALID = 0xFFFFFFFF

@@ -12,8 +12,8 @@ import warnings
 
 import numpy as np
 
-from .errors import LightsliceError
-from .imageio import as_rgb
+from lightslice_mi.errors import LightsliceError
+from lightslice_mi.io.exr import as_rgb
 
 __all__ = [
     "FLOOR_FRACTION",
@@ -104,7 +104,7 @@ def rmse(img, ref) -> float:
 
 
 def _srgb_float(rgb: np.ndarray, exposure: float) -> np.ndarray:
-    """Tone map as :func:`~lightslice_mi.imageio.tonemap_srgb` but without 8-bit quantisation."""
+    """Tone map as :func:`~lightslice_mi.io.exr.tonemap_srgb` but without 8-bit quantisation."""
     x = np.clip(np.nan_to_num(rgb * (2.0**exposure), nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
 

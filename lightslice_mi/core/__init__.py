@@ -1,0 +1,1 @@
+"""Stages shared by every integrator: gather points, VPLs, the transport matrix A."""

@@ -1,0 +1,1 @@
+"""Images in and out: EXR/PNG files, error metrics, comparisons, pictures of A."""

@@ -1,0 +1,1 @@
+"""Lightcuts: the light tree, its bounds and the cut search."""
