@@ -23,93 +23,60 @@ from lightslice_mi.core.region import camera_region
 from lightslice_mi.core.usefulness import LOW_USEFULNESS, vpl_usefulness
 from lightslice_mi.core.vpl import generate_vpls
 from lightslice_mi.errors import LightsliceError
+from lightslice_mi.integrators.properties import Prop, describe, parameter_table, read_props
 from lightslice_mi.io.metrics import channel_luminance
 from lightslice_mi.progress import Progress, warn
 
-_MISSING = object()
-
-
-def read_prop(props: mi.Properties, plugin: str, name: str, default: Any, kind: type,
-              minimum: float | None = None, maximum: float | None = None, min_inclusive: bool = True,
-              max_inclusive: bool = True) -> Any:
-    """Read and validate one plugin property; raise a one-line :class:`LightsliceError` if bad."""
-    value = props[name] if name in props else _MISSING
-    if value is _MISSING:
-        value = default
-    elif kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                value = int(value)
-            else:
-                raise LightsliceError(f"{plugin}: property '{name}' must be an integer, got {value!r}")
-    elif kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise LightsliceError(f"{plugin}: property '{name}' must be a number, got {value!r}")
-        value = float(value)
-    elif kind is bool:
-        if not isinstance(value, bool):
-            raise LightsliceError(f"{plugin}: property '{name}' must be true or false, got {value!r}")
-    low_bad = minimum is not None and (value < minimum if min_inclusive else value <= minimum)
-    high_bad = maximum is not None and (value > maximum if max_inclusive else value >= maximum)
-    if low_bad or high_bad:
-        rng = f"{'>=' if min_inclusive else '>'} {minimum}" if minimum is not None else ""
-        if maximum is not None:
-            rng += (" and " if rng else "") + f"{'<=' if max_inclusive else '<'} {maximum}"
-        raise LightsliceError(f"{plugin}: property '{name}' = {value!r} is out of range (must be {rng})")
-    return value
+#: Properties of every many-lights integrator.
+BASE_PROPERTIES = (
+    Prop("num_vpls", int, 100_000, "Total number of VPLs n (direct + indirect, see\n"
+         ":mod:`lightslice_mi.core.vpl`).", 1, 50_000_000),
+    Prop("max_depth", int, 8, "Longest path length, as in Mitsuba's ``path``: 1 = visible emitters,\n"
+         "2 = direct lighting. -1 is not allowed (VPL paths need a bound).", 1, 64),
+    Prop("clamp", float, 0.005, "Distance clamp: d^2 >= (clamp x D)^2 in the geometry term, D the\n"
+         "diagonal of the box the gather points fill (what the camera sees,\n"
+         ":mod:`lightslice_mi.core.region`), so a large ground plane or sky dome around the visible\n"
+         "part does not change it. 0 disables it.", 0.0, 1.0),
+    Prop("aim_share", float, 0.9, "Share of the particles from infinite emitters (env map, sun/sky,\n"
+         "constant, directional) that start on nested disks about the region the camera sees (density\n"
+         "falling off as 1/distance^2); the rest start on the whole scene's disk, as in Mitsuba's\n"
+         "``sample_ray``; all are weighted by the mixture density (unbiased). 0 emits over the whole\n"
+         "scene only.", 0.0, 1.0),
+    Prop("vpl_candidates", int, 4, "Candidate VPLs per kept VPL: ``vpl_candidates`` x ``num_vpls`` VPLs\n"
+         "are generated and ``num_vpls`` kept by their contribution to a few hundred pilot gather\n"
+         "points, re-weighted so the estimate stays unbiased (Georgiev & Slusallek 2010,\n"
+         ":mod:`lightslice_mi.core.importance`). 1 keeps every generated VPL (plain instant radiosity).",
+         1, 64),
+    Prop("vpl_seed", int, -1, "Seed of the VPLs (generation and selection) alone; -1 uses the render's\n"
+         "seed. Fixing the render seed and varying this one shows the noise of the VPL set without the\n"
+         "pixel sampling's.", -1, 2**31 - 1),
+)
+#: Names of the base properties, for the subclasses' parameter tables.
+BASE_NAMES = ", ".join(p.name for p in BASE_PROPERTIES)
 
 
 class ManyLightsIntegrator(ADIntegrator):
-    """Base class: gather points, VPLs and the transport matrix A, shared by all integrators.
+    __doc__ = """Base class: gather points, VPLs and the transport matrix A, shared by all integrators.
 
-    .. pluginparameters::
+    A subclass implements :meth:`solve` (estimate the row sums of A) and lists its own properties in
+    ``PROPERTIES``; the base reads and validates them with its own (:mod:`.properties`).
 
-     * - num_vpls
-       - |int|
-       - Total number of VPLs n (direct + indirect, see :mod:`lightslice_mi.core.vpl`). (Default: 100000)
-     * - max_depth
-       - |int|
-       - Longest path length, as in Mitsuba's ``path``: 1 = visible emitters, 2 = direct lighting.
-         -1 is not allowed (VPL paths need a bound). (Default: 8)
-     * - clamp
-       - |float|
-       - Distance clamp: d^2 >= (clamp x D)^2 in the geometry term, D the diagonal of the box the
-         gather points fill (what the camera sees, :mod:`lightslice_mi.core.region`), so a large ground
-         plane or sky dome around the visible part does not change it. 0 disables it. (Default: 0.005)
-     * - aim_share
-       - |float|
-       - Share of the particles from infinite emitters (env map, sun/sky, constant, directional) that
-         start on nested disks about the region the camera sees (density falling off as 1/distance^2);
-         the rest start on the whole scene's disk, as in Mitsuba's ``sample_ray``; all are weighted
-         by the mixture density (unbiased). 0 emits over the whole scene only. (Default: 0.9)
-     * - vpl_candidates
-       - |int|
-       - Candidate VPLs per kept VPL: ``vpl_candidates`` x ``num_vpls`` VPLs are generated and
-         ``num_vpls`` kept by their contribution to a few hundred pilot gather points, re-weighted so
-         the estimate stays unbiased (Georgiev & Slusallek 2010, :mod:`lightslice_mi.core.importance`).
-         1 keeps every generated VPL (plain instant radiosity). (Default: 4)
-     * - vpl_seed
-       - |int|
-       - Seed of the VPLs (generation and selection) alone; -1 uses the render's seed. Fixing the
-         render seed and varying this one shows the noise of the VPL set without the pixel sampling's.
-         (Default: -1)
-    """
+""" + parameter_table(BASE_PROPERTIES)
 
     #: XML name, used in messages.
     plugin_name = "many-lights"
 
+    #: The subclass's own properties (read before the base's).
+    PROPERTIES: tuple[Prop, ...] = ()
+
     def __init__(self, props: mi.Properties) -> None:
-        # ADIntegrator reads max_depth/rr_depth itself; validate first so users get our message.
-        name = self.plugin_name
-        self.num_vpls = read_prop(props, name, "num_vpls", 100_000, int, 1, 50_000_000)
-        max_depth = read_prop(props, name, "max_depth", 8, int, 1, 64)
-        self.clamp = read_prop(props, name, "clamp", 0.005, float, 0.0, 1.0)
-        self.aim_share = read_prop(props, name, "aim_share", 0.9, float, 0.0, 1.0)
-        self.vpl_candidates = read_prop(props, name, "vpl_candidates", 4, int, 1, 64)
-        self.vpl_seed = read_prop(props, name, "vpl_seed", -1, int, -1, 2**31 - 1)
-        props["max_depth"] = max_depth
+        self.properties = read_props(props, self.plugin_name, type(self).PROPERTIES + BASE_PROPERTIES)
+        for key, value in self.properties.items():
+            setattr(self, key, value)
+        # ADIntegrator reads max_depth itself: hand it the validated value.
+        props["max_depth"] = self.max_depth
         super().__init__(props)
-        self.max_depth = max_depth
+        self.max_depth = self.properties["max_depth"]
         self.last_stats: dict[str, Any] = {}
         self.last_vpls = None
         self.last_gather = None
@@ -119,20 +86,19 @@ class ManyLightsIntegrator(ADIntegrator):
         """Estimate I(i) = sum_j A(i, j) for every gather point i (m values); fill ``stats``."""
         raise NotImplementedError
 
-    def describe(self) -> str:
-        """Subclass-specific part of :meth:`to_string`."""
-        return ""
-
-    # ---------------------------------------------------------------------------------------------
     def to_string(self) -> str:
-        extra = self.describe()
-        return (f"{type(self).__name__}[num_vpls = {self.num_vpls}, max_depth = {self.max_depth}, "
-                f"clamp = {self.clamp}, aim_share = {self.aim_share}, "
-                f"vpl_candidates = {self.vpl_candidates}, vpl_seed = {self.vpl_seed}"
-                f"{', ' + extra if extra else ''}]")
+        return f"{type(self).__name__}[{describe(self.properties)}]"
 
     def aov_names(self) -> list[str]:
         return []
+
+    def render_forward(self, *args, **kwargs):
+        raise LightsliceError(f"{self.plugin_name}: the many-lights integrators are not differentiable "
+                              "(render_forward is not supported); use Mitsuba's prb for derivatives")
+
+    def render_backward(self, *args, **kwargs):
+        raise LightsliceError(f"{self.plugin_name}: the many-lights integrators are not differentiable "
+                              "(render_backward is not supported); use Mitsuba's prb for derivatives")
 
     def render(self, scene: mi.Scene, sensor: int | mi.Sensor = 0, seed: int = 0, spp: int = 0,
                develop: bool = True, evaluate: bool = True) -> mi.TensorXf:

@@ -49,18 +49,17 @@ report large gains at 32-256 samples per pixel.
 
 from __future__ import annotations
 
-import ctypes
 import math
-import os
 import time
 from typing import Any
 
 import drjit as dr
 import mitsuba as mi
 
+from lightslice_mi.backend.jit import set_llvm_block_size
 from lightslice_mi.core.kernel import TransportMatrix
-from lightslice_mi.errors import LightsliceError
-from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
+from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.lightcuts.tree import (
     INVALID,
     LOBE_RINGS,
@@ -76,24 +75,6 @@ GLOSSY_SAFETY = 2.0
 HEAP_CAPACITY = 8192
 #: Gather points per kernel launch (progress granularity; memory does not depend on it).
 BATCH = 1 << 16
-
-
-def _set_llvm_block_size(size: int) -> int | None:
-    """Set Dr.Jit's LLVM work-block size (lanes per parallel task); return the old one, None if unknown.
-
-    The refinement kernel runs hundreds of loop iterations per lane: with the default block of 16384
-    lanes an image of 160 x 90 gather points would run on one thread. The setter is a C++ entry point
-    without a Python binding, reached through ctypes; if it is missing nothing changes.
-    """
-    try:
-        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
-        getter = lib._Z19jit_llvm_block_sizev
-        getter.restype = ctypes.c_uint32
-        old = int(getter())
-        lib._Z23jit_llvm_set_block_sizej(ctypes.c_uint32(size))
-        return old
-    except (OSError, AttributeError):
-        return None
 
 
 class Receivers:
@@ -215,34 +196,18 @@ def node_bound(T: DrLightTree, rcv: Receivers, node: mi.UInt32, active: mi.Bool 
 
 
 class LightcutsIntegrator(ManyLightsIntegrator):
-    """Lightcuts (Walter et al. 2005) over the VPLs of the scene, per gather point (module docstring).
+    PROPERTIES = (
+        Prop("error", float, 0.01, "Relative error threshold: refine until every cluster's bound is below\n"
+             "``error`` x the gather point's estimate (the paper uses 0.02, its tables 0.01).", 0.0,
+             low_open=True),
+        Prop("max_cut", int, 1000, "Largest cut (clusters per gather point); 0 means unlimited (n VPLs,\n"
+             "but at most 8192 clusters awaiting refinement).", 0, 50_000_000),
+    )
+    __doc__ = """Lightcuts (Walter et al. 2005) over the VPLs of the scene, per gather point (module doc).
 
-    .. pluginparameters::
-
-     * - error
-       - |float|
-       - Relative error threshold: refine until every cluster's bound is below ``error`` x the
-         gather point's estimate (the paper uses 0.02, its tables 0.01). (Default: 0.01)
-     * - max_cut
-       - |int|
-       - Largest cut (clusters per gather point); 0 means unlimited (n VPLs, but at most
-         8192 clusters awaiting refinement). (Default: 1000)
-     * - num_vpls, max_depth, clamp, aim_share
-       - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
-    """
+""" + parameter_table(PROPERTIES, BASE_NAMES)
 
     plugin_name = "lightcuts"
-
-    def __init__(self, props: mi.Properties) -> None:
-        name = self.plugin_name
-        self.error = read_prop(props, name, "error", 0.01, float, 0.0, min_inclusive=False)
-        if not math.isfinite(self.error):
-            raise LightsliceError(f"{name}: property 'error' = {self.error!r} must be a finite number > 0")
-        self.max_cut = read_prop(props, name, "max_cut", 1000, int, 0, 50_000_000)
-        super().__init__(props)
-
-    def describe(self) -> str:
-        return f"error = {self.error}, max_cut = {self.max_cut}"
 
     # ---------------------------------------------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
@@ -263,7 +228,7 @@ class LightcutsIntegrator(ManyLightsIntegrator):
         total_rays = 0
         total_cut = 0
         largest = 0
-        old_block = _set_llvm_block_size(512)
+        old_block = set_llvm_block_size(512)
         try:
             for b0 in range(0, m_valid, BATCH):
                 cur = min(BATCH, m_valid - b0)
@@ -282,7 +247,7 @@ class LightcutsIntegrator(ManyLightsIntegrator):
                     A.progress("cuts", (b0 + cur) / max(m_valid, 1))
         finally:
             if old_block is not None:
-                _set_llvm_block_size(old_block)
+                set_llvm_block_size(old_block)
         dr.sync_thread()
         t_cuts = time.perf_counter() - t0
         A.stats.add("cuts", total_rays, t_cuts)

@@ -10,7 +10,8 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix
-from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
+from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.lightslice.clustering import PerSliceClusters, initial_clusters, refine_clusters
 from lightslice_mi.lightslice.lobes import (
@@ -36,7 +37,23 @@ from lightslice_mi.lightslice.slicing import (
 
 
 class LightSliceIntegrator(ManyLightsIntegrator):
-    r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
+    PROPERTIES = (
+        Prop("columns", int, 500, "Cluster budget per slice (representative columns per slice); the\n"
+             "paper uses 400.", 1, 1_000_000),
+        Prop("max_slice_size", int, 0, "Largest number of gather points in one slice; 0 = automatic,\n"
+             "max(64, m / 300) for m gather points (the authors' rule), i.e. about 300 slices.", 0, 1 << 30),
+        Prop("neighbors", int, 8, "Neighbouring slices whose rows join L_i.", 0, 1024),
+        Prop("initial_fraction", float, 0.3, "Initial (global) clusters as a fraction of ``columns``.",
+             0.0, 1.0, low_open=True),
+        Prop("local_share", float, 0.8, "Share of a representative's draw probability that follows its\n"
+             "local norm ||L_j^i|| instead of the global ||R_j|| (0 = the paper's global norm; step 5).",
+             0.0, 1.0, high_open=True),
+        Prop("lobes", bool, True, "Sum the VPLs inside near-specular lobes of gather points, and the\n"
+             "gather points inside those of VPLs, exactly (see above); false = the paper's pipeline."),
+        Prop("glossy_samples", int, 4, "Representatives per cluster averaged by glossy gather points\n"
+             "without a lobe cone (see above); 1 = one, as in the paper.", 1, 64),
+    )
+    __doc__ = r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
 
     1. **Matrix slicing** (:func:`~lightslice_mi.lightslice.slicing.build_slices`): gather points
        embedded in 6D (position, normal x mean bounding-box extent / 8), split by a kd-tree along the
@@ -71,37 +88,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     Lambertian scenes have none of these and render as without. The measurements behind each default
     are in ``docs/design.md``.
 
-    .. pluginparameters::
-
-     * - num_vpls, max_depth, clamp, aim_share, vpl_candidates, vpl_seed
-       - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
-     * - columns
-       - |int|
-       - Cluster budget per slice (representative columns per slice); the paper uses 400.
-         (Default: 500)
-     * - max_slice_size
-       - |int|
-       - Largest number of gather points in one slice; 0 = automatic, max(64, m / 300) for m gather
-         points (the authors' rule), i.e. about 300 slices. (Default: 0)
-     * - neighbors
-       - |int|
-       - Neighbouring slices whose rows join L_i. (Default: 8)
-     * - initial_fraction
-       - |float|
-       - Initial (global) clusters as a fraction of ``columns``, in (0, 1]. (Default: 0.3)
-     * - local_share
-       - |float|
-       - Share of a representative's draw probability that follows its local norm ||L_j^i|| instead of
-         the global ||R_j|| (0 = the paper's global norm; see step 5), in [0, 1). (Default: 0.8)
-     * - lobes
-       - |bool|
-       - Sum the VPLs inside near-specular lobes of gather points, and the gather points inside those
-         of VPLs, exactly (see above); false = the paper's pipeline. (Default: true)
-     * - glossy_samples
-       - |int|
-       - Representatives per cluster averaged by glossy gather points without a lobe cone (see
-         above); 1 = one, as in the paper. In [1, 64]. (Default: 4)
-
+""" + parameter_table(PROPERTIES, BASE_NAMES) + """
     .. tabs::
 
         .. code-tab:: python
@@ -117,28 +104,11 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     plugin_name = "lightslice"
 
     def __init__(self, props: mi.Properties) -> None:
-        name = self.plugin_name
-        self.columns = read_prop(props, name, "columns", 500, int, 1, 1_000_000)
-        # 0 = automatic; a negative size is an error.
-        self.max_slice_size = read_prop(props, name, "max_slice_size", 0, int, 0, 1 << 30)
-        self.neighbors = read_prop(props, name, "neighbors", 8, int, 0, 1024)
-        self.initial_fraction = read_prop(props, name, "initial_fraction", 0.3, float, 0.0, 1.0,
-                                          min_inclusive=False)
-        self.local_share = read_prop(props, name, "local_share", 0.8, float, 0.0, 1.0, max_inclusive=False)
-        self.lobes = read_prop(props, name, "lobes", True, bool)
-        self.glossy_samples = read_prop(props, name, "glossy_samples", 4, int, 1, 64)
-
         super().__init__(props)
         self.last_slices: Slices | None = None
         self.last_R: mi.TensorXf | None = None
         self.last_assign: np.ndarray | None = None
         self.last_clusters: PerSliceClusters | None = None
-
-    def describe(self) -> str:
-        return (f"columns = {self.columns}, max_slice_size = {self.max_slice_size}, "
-                f"neighbors = {self.neighbors}, initial_fraction = {self.initial_fraction}, "
-                f"local_share = {self.local_share}, lobes = {self.lobes}, "
-                f"glossy_samples = {self.glossy_samples}")
 
     # ---------------------------------------------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:

@@ -11,7 +11,8 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix
-from lightslice_mi.integrators.base import ManyLightsIntegrator, read_prop
+from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
+from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.io.pictures import matrix_picture
 from lightslice_mi.lightslice.clustering import (
     initial_clusters,
@@ -39,7 +40,12 @@ def stratified_rows(gp_grid: tuple[int, int], spp: int, rows: int, seed: int) ->
 
 
 class MRCSIntegrator(ManyLightsIntegrator):
-    r"""Matrix Row-Column Sampling: one global light clustering, full columns rendered.
+    PROPERTIES = (
+        Prop("rows", int, 300, "Sampled rows (the authors' default is 300).", 1, 1_000_000),
+        Prop("columns", int, 900, "Number of clusters, i.e. representative columns (authors: 900).",
+             1, 10_000_000),
+    )
+    __doc__ = r"""Matrix Row-Column Sampling: one global light clustering, full columns rendered.
 
     1. ``rows`` rows of A sampled stratified over the image (a jittered grid of pixels), each a full row
        over all n VPLs (shadow rays): the reduced matrix R.
@@ -51,30 +57,14 @@ class MRCSIntegrator(ManyLightsIntegrator):
        (sum_{p in C} ||R_p||) / ||R_j||; sample t of every pixel uses representative t, and every
        representative is rendered as a full column (all pixels).
 
-    .. pluginparameters::
-
-     * - num_vpls, max_depth, clamp, aim_share
-       - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
-     * - rows
-       - |int|
-       - Sampled rows (the authors' default is 300). (Default: 300)
-     * - columns
-       - |int|
-       - Number of clusters, i.e. representative columns (authors: 900). (Default: 900)
-    """
+""" + parameter_table(PROPERTIES, BASE_NAMES)
 
     plugin_name = "mrcs"
 
     def __init__(self, props: mi.Properties) -> None:
-        name = self.plugin_name
-        self.rows = read_prop(props, name, "rows", 300, int, 1, 1_000_000)
-        self.columns = read_prop(props, name, "columns", 900, int, 1, 10_000_000)
         super().__init__(props)
         self.last_R: mi.TensorXf | None = None
         self.last_assign: np.ndarray | None = None
-
-    def describe(self) -> str:
-        return f"rows = {self.rows}, columns = {self.columns}"
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         gp = A.gp

@@ -7,21 +7,18 @@ from typing import Any
 import mitsuba as mi
 
 from lightslice_mi.core.kernel import TransportMatrix
-from lightslice_mi.integrators.base import ManyLightsIntegrator
+from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
+from lightslice_mi.integrators.properties import parameter_table
 
 
 class VPLIntegrator(ManyLightsIntegrator):
-    """Brute-force VPL rendering: the exact row sums I(i) = sum_j A(i, j) of the transport matrix.
+    __doc__ = """Brute-force VPL rendering: the exact row sums I(i) = sum_j A(i, j) of the transport matrix.
 
     Every gather point is connected to every VPL by a shadow ray (m x n elements, in bounded
     chunks). This is the reference that the LightSlice, MRCS and lightcuts images are measured against:
     they estimate exactly this image. The render seed seeds the VPLs.
 
-    .. pluginparameters::
-
-     * - num_vpls, max_depth, clamp, aim_share
-       - see :class:`~lightslice_mi.integrators.base.ManyLightsIntegrator`
-    """
+""" + parameter_table((), BASE_NAMES)
 
     plugin_name = "vpl"
 

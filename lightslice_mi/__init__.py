@@ -66,10 +66,7 @@ def register() -> list[str]:
     if _registered_variant is not None:
         importlib.reload(base)
     for name, module in INTEGRATORS.items():
-        try:
-            mod = importlib.import_module(f".integrators.{module}", __name__)
-        except ModuleNotFoundError:
-            continue
+        mod = importlib.import_module(f".integrators.{module}", __name__)
         if _registered_variant is not None:
             importlib.reload(mod)
         names.append(name)

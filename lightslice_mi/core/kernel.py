@@ -105,11 +105,10 @@ class TransportMatrix:
 
     # ------------------------------------------------------------------------------------------
     def element(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True,
-                visibility: bool = True, bsdf: bool = True) -> mi.Spectrum:
+                visibility: bool = True) -> mi.Spectrum:
         """A(i, j) for index arrays i, j (symbolic; nothing is evaluated here).
 
-        ``visibility=False`` drops V (used by lightcuts' bounds), ``bsdf=False`` replaces the gather
-        point's BSDF by its cosine |n_i . w| alone.
+        ``visibility=False`` drops V (used by lightcuts' bounds).
         """
         gp, vp = self.gp, self.vpls
         active = mi.Bool(active) & dr.gather(mi.Bool, gp.valid, i, active)
@@ -146,10 +145,7 @@ class TransportMatrix:
         if self.has_point:
             emit = dr.select(is_point, emit * self._point_emission(it, j, is_point), emit)
         active &= dr.any(emit > 0.0)
-        if bsdf:
-            f = self._gather_bsdf(i, w, active)
-        else:
-            f = mi.Spectrum(dr.abs(dr.dot(it.n, w)))
+        f = self._gather_bsdf(i, w, active)
         value = beta * f * emit * geom
         active &= dr.any(value > 0.0)
         if visibility:
@@ -241,7 +237,7 @@ class TransportMatrix:
 
         return self.accumulate(n, pairs, stage=stage)
 
-    def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows", bsdf: bool = True) -> mi.TensorXf:
+    def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows") -> mi.TensorXf:
         """Full rows A(row_idx, :) as a device tensor of shape (r, n, C), C = 3 (RGB) or 1 (mono).
 
         Each chunk is evaluated, then copied into the tensor's storage on the device, so the r x n
@@ -258,7 +254,7 @@ class TransportMatrix:
         flat = dr.empty(mi.Float, r * n * channels)
         t0 = time.perf_counter()
         for row, i, j, done in self._full_row_tiles(row_idx):
-            value = self.element(i, j, True, bsdf=bsdf)
+            value = self.element(i, j, True)
             dr.eval(value)
             base = (row * dr.opaque(mi.UInt32, n) + j) * channels
             for c in range(channels):
@@ -330,7 +326,7 @@ class TransportMatrix:
                 j = idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
                 yield row, dr.gather(mi.UInt32, row_idx, row), j, (r0 + cur_r) / r
 
-    def rows(self, row_idx: mi.UInt32, stage: str = "rows", bsdf: bool = True) -> np.ndarray:
+    def rows(self, row_idx: mi.UInt32, stage: str = "rows") -> np.ndarray:
         """Full rows A(row_idx, :) as a float32 numpy array of shape (r, n, C) (see :meth:`rows_tensor`)."""
-        return np.asarray(self.rows_tensor(row_idx, stage, bsdf)).reshape(
+        return np.asarray(self.rows_tensor(row_idx, stage)).reshape(
             dr.width(row_idx), self.n, dr.size_v(mi.Spectrum))

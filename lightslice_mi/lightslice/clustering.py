@@ -186,20 +186,6 @@ def _for_rows(nr: int, state: tuple, body):
 _REORDER_FRACTION = 2.0
 #: Entries per lane of the chunked segment reductions.
 _CHUNK = 32
-#: Set to True to synchronise and time every phase of a split step (stats "prof_*"); slows things down.
-PROFILE = False
-
-
-def _tick(stats: dict, name: str, t: list) -> None:
-    """With PROFILE: add the wall time (and the process CPU time, "cpu_*") since the last tick."""
-    if PROFILE:
-        dr.sync_thread()
-        now, cpu = time.perf_counter(), time.process_time()
-        stats["prof_" + name] = stats.get("prof_" + name, 0.0) + now - t[0]
-        stats["cpu_" + name] = stats.get("cpu_" + name, 0.0) + cpu - t[1]
-        t[0], t[1] = now, cpu
-
-
 def _chunk_plan(counts: np.ndarray, ch: int):
     """Cut consecutive groups of ``counts`` entries into chunks of <= ``ch``.
 
@@ -756,16 +742,12 @@ class _Batch:
             raise LightsliceError(
                 f"refine_clusters: batch of {B} slices x {n} columns too large; lower batch_slices")
         self.rl_dr = _u32(rows_b.reshape(-1))  # global rows of each slice's local matrix
-        tk = [t0, time.process_time()]
         w_iq, flag = pre if pre is not None else (None, None)
         if w_iq is None:
             w_iq = _local_norms(gl, rows_b)
             flag = _splittable(w_iq, B, n, float(min_share))
-        _tick(stats, "setup_norms", tk)
         nzc, nz_before = self._layout(flag)
-        _tick(stats, "setup_layout", tk)
         self._compact(w_iq, flag)
-        _tick(stats, "setup_compact", tk)
         # the representatives' draw needs ||L_p^i|| again when it mixes in the local norms
         self.w_iq = w_iq if self.local_share > 0 else None
         del w_iq, flag
@@ -911,7 +893,6 @@ class _Batch:
         dim, nbins = self.dim, self.nbins
         A = len(act)
         st = self.stats
-        tk = [time.perf_counter(), time.process_time()]
         s0 = self.cstart[act, kk]
         nz = self.nz[act, kk]
         T = int(nz.sum())
@@ -923,7 +904,6 @@ class _Batch:
         eT = dr.gather(mi.UInt32, self.sp, posC)
         wT = dr.gather(mi.Float, self.cw, eT)
         dr.eval(local, posC, eT, wT)
-        _tick(st, "gather", tk)
 
         # 1. draw two columns per cluster with probability proportional to ||L_p||  [sync 1]
         ab = dr.gather(mi.UInt32, eT, self._draw_two(step, act, seg_start, nz, wT))
@@ -939,7 +919,6 @@ class _Batch:
             mean = self.S[act[bad], kk[bad]] / self.W[act[bad], kk[bad]][:, None]
             dirv[bad] = mean - L_ab[bad, 0]
         dnorm = np.sqrt((dirv**2).sum(1))
-        _tick(st, "draw", tk)
 
         # 2. project the normalised columns L̄_p on the line; bin of every column between the extreme
         #    projections of its cluster (halves of the range when all projections are equal)
@@ -952,7 +931,6 @@ class _Batch:
         bin_half = dr.select(local < dr.gather(mi.UInt32, _u32(nz // 2), seg), mi.UInt32(0), mi.UInt32(1))
         binT = dr.select(dr.gather(mi.Bool, ok_span, seg), bin_lin, bin_half)
         dr.eval(binT)
-        _tick(st, "project", tk)
 
         # 3. W and S per (cluster, bin) on a systematic sample of <= `sample` columns per cluster
         #    (scaling a cluster's sample does not move its best cut, so no weights are needed)  [sync 2]
@@ -974,7 +952,6 @@ class _Batch:
             # one lane per cluster walks its sorted sample and finds the cut
             s_key = dr.gather(mi.UInt32, skey, sperm)
             dr.eval(s_key, s_e)
-            _tick(st, "sample", tk)
             # 4. best cut: minimise cost(left) + cost(right) over bin boundaries, both sides non-empty
             bcut, ok = _best_cuts(self.cP, dim, nbins, s_e, s_key, ss_start, ns)
         else:
@@ -984,7 +961,6 @@ class _Batch:
             scnt_np = _np(scnt).astype(np.int64).reshape(A, nbins)
             slot_start = np.concatenate([[0], np.cumsum(scnt_np.reshape(-1))[:-1]])
             bsum = _range_sums(self.cP, dim, s_e, slot_start, scnt_np.reshape(-1)).reshape(A, nbins, dim + 1)
-            _tick(st, "sample", tk)
 
             # 4. best cut: minimise cost(left) + cost(right) over bin boundaries, both sides non-empty
             cum = np.cumsum(bsum, axis=1)
@@ -996,7 +972,6 @@ class _Batch:
             bcut = np.argmin(np.where(valid, tot, np.inf), axis=1)
             ok = valid[np.arange(A), bcut]
             bcut = np.where(ok, bcut, nbins)  # no valid cut: nothing goes left (cluster is then frozen)
-        _tick(st, "cut", tk)
 
         # 5. stable partition of every range: columns with bin <= cut first  [sync 3: left counts]
         left = binT <= dr.gather(mi.UInt32, _u32(bcut), seg)
@@ -1012,7 +987,6 @@ class _Batch:
             left, rank, dr.gather(mi.UInt32, _u32(nl), seg) + local - rank)
         dr.scatter(self.sp, eT, newpos)
         dr.eval(self.sp)
-        _tick(st, "partition", tk)
 
         # 6. exact W, S of the smaller part (a prefix or a suffix of the range); the other part is
         #    the parent minus it  [sync 4]
@@ -1025,7 +999,6 @@ class _Batch:
         wl = np.where(small_left, sm[:, dim], pW - sm[:, dim])
         sl = np.where(small_left[:, None], sm[:, :dim], pS - sm[:, :dim])
         wr, sr = pW - wl, pS - sl
-        _tick(st, "childsums", tk)
 
         # 7. table: the left part becomes a new cluster, the right part keeps the id (and the tail of
         #    (near-)zero-L columns that follows it in the full state)
@@ -1051,7 +1024,6 @@ class _Batch:
         self.nrep[a] += 1
         st["entries_visited"] += T
         self._since_reorder += T
-        _tick(st, "table", tk)
 
     def _reorder(self) -> None:
         """Store the compact columns in their current permutation order (then ``sp`` = identity).
@@ -1062,7 +1034,6 @@ class _Batch:
         """
         if self.E == 0:
             return
-        tk = [time.perf_counter(), time.process_time()]
         sp, cP = self.sp, self.cP
         if cP.split:
             for m in range(cP.npk):
@@ -1080,7 +1051,6 @@ class _Batch:
         dr.eval(self.cq, self.cw, self.sp)
         self._since_reorder = 0
         self.stats["reorders"] = self.stats.get("reorders", 0) + 1
-        _tick(self.stats, "reorder", tk)
 
     def _project(self, seg_start, nz, eT, wT, dir_dr):
         """t_p = L_p . dir / ||L_p|| for the T columns, and min/max of t per segment.

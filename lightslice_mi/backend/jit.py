@@ -1,0 +1,26 @@
+"""Dr.Jit settings that have no Python binding (imports drjit: not for the libLLVM selection)."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+import drjit as dr
+
+
+def set_llvm_block_size(size: int) -> int | None:
+    """Set Dr.Jit's LLVM work-block size (lanes per parallel task); return the old one, None if unknown.
+
+    A kernel with hundreds of loop iterations per lane (lightcuts' cut search): with the default
+    block of 16384 lanes an image of 160 x 90 gather points would run on one thread. The setter is a
+    C++ entry point without a Python binding, reached through ctypes; if it is missing nothing changes.
+    """
+    try:
+        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+        getter = lib._Z19jit_llvm_block_sizev
+        getter.restype = ctypes.c_uint32
+        old = int(getter())
+        lib._Z23jit_llvm_set_block_sizej(ctypes.c_uint32(size))
+        return old
+    except (OSError, AttributeError):
+        return None
