@@ -16,6 +16,7 @@ import numpy as np
 from mitsuba.ad.integrators.common import ADIntegrator
 
 from lightslice_mi import check_variant
+from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.gather import sample_gather_points
 from lightslice_mi.core.importance import select_vpls
 from lightslice_mi.core.kernel import TransportMatrix
@@ -24,7 +25,6 @@ from lightslice_mi.core.usefulness import LOW_USEFULNESS, vpl_usefulness
 from lightslice_mi.core.vpl import generate_vpls
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.integrators.properties import Prop, describe, parameter_table, read_props
-from lightslice_mi.io.metrics import channel_luminance
 from lightslice_mi.progress import Progress, warn
 
 #: Properties of every many-lights integrator.

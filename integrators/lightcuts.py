@@ -57,6 +57,7 @@ import drjit as dr
 import mitsuba as mi
 
 from lightslice_mi.backend.jit import set_llvm_block_size
+from lightslice_mi.core.color import luminance
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
@@ -66,7 +67,6 @@ from lightslice_mi.lightcuts.tree import (
     DrLightTree,
     box_cos_bound,
     light_tree_from_vpls,
-    luminance,
 )
 
 #: Multiplier of the probed material bound of glossy BSDFs (see the module docstring).

@@ -11,6 +11,7 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.rng import Stream
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.io.pictures import matrix_picture
@@ -26,7 +27,7 @@ def stratified_rows(gp_grid: tuple[int, int], spp: int, rows: int, seed: int) ->
     w, h = gp_grid
     gx = max(1, min(w, int(round(math.sqrt(rows * w / max(h, 1))))))
     gy = max(1, min(h, int(math.ceil(rows / gx))))
-    rng = np.random.default_rng(seed + 101)
+    rng = np.random.default_rng(seed + Stream.MRCS_ROWS)
     cells = np.arange(gx * gy)
     if cells.size > rows:  # drop a random subset of cells so that exactly `rows` remain
         cells = np.sort(rng.choice(cells, size=rows, replace=False))

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import lightslice_mi  # noqa: F401  (LLVM, variant, plugin registration)
+from lightslice_mi.core.color import luminance_np
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.lightcuts import tree as lt
@@ -208,7 +209,7 @@ def test_tree_structure(middle):
             stack += [T.left[k], T.left[k] + 1]
     # Every VPL is exactly one reachable leaf.
     assert sorted(T.rep[leaves & reachable]) == list(range(n))
-    w = lt.luminance_np(v["intensity"])
+    w = luminance_np(v["intensity"])
     assert T.weight[T.root] == pytest.approx(w.sum())
     inner = np.nonzero((T.left >= 0) & reachable & (np.arange(T.num_nodes) != T.root))[0]
     for k in inner:
@@ -247,7 +248,7 @@ def test_representative_probability_is_proportional_to_weight():
     for seed in range(trials):
         T = lt.build_light_tree(v, normal_scale=0.3, seed=seed)
         counts[T.rep[T.root]] += 1
-    w = lt.luminance_np(v["intensity"])
+    w = luminance_np(v["intensity"])
     expected = w / w.sum() * trials
     assert np.all(np.abs(counts - expected) < 5 * np.sqrt(expected) + 5)
 

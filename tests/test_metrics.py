@@ -54,7 +54,7 @@ def test_relative_error_is_exposure_invariant_and_floored(ref):
 
 def test_luminance_rec709():
     px = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]])
-    np.testing.assert_allclose(metrics.luminance(px)[0], [0.2126, 0.7152, 0.0722, 1.0])
+    np.testing.assert_allclose(metrics.luminance(px)[0], [0.212671, 0.715160, 0.072169, 1.0])
 
 
 def test_l2_and_rmse_values():

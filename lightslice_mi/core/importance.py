@@ -30,12 +30,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.core.usefulness import Usefulness
 from lightslice_mi.core.vpl import VPLs
-from lightslice_mi.io.metrics import channel_luminance
 
 #: Pilot gather points for the importance Phi_j (each costs one shadow ray per candidate).
 PILOT_ROWS = 256

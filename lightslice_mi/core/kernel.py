@@ -25,11 +25,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.region import camera_region
 from lightslice_mi.core.vpl import VPLKind, VPLs
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightcuts.tree import luminance
 
 #: Default number of matrix elements per fused kernel launch.
 DEFAULT_CHUNK = 1 << 23

@@ -29,6 +29,8 @@ class Stream(IntEnum):
     COUNT_SKETCH = 0xC1A5
     MRCS_SPLIT = 0x3C
     SLICE_ROWS = 0x51CE
+    MRCS_ROWS = 101  # numpy seed offset (default_rng(seed + 101)) of MRCS's stratified rows
+    LIGHT_TREE = 0x11C7  # lightcuts' tree build (random split candidates)
 
 
 #: Particle batches per render (the streams PARTICLES .. PARTICLES + PARTICLE_BATCHES - 1).

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream, numpy_rng
-from lightslice_mi.io.metrics import channel_luminance
 
 #: Gather points sampled for the diagnostic (each costs one shadow ray per VPL).
 USEFULNESS_ROWS = 128

@@ -38,6 +38,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import lambertian_probe
 from lightslice_mi.core.region import CameraRegion
 from lightslice_mi.core.rng import PARTICLE_BATCHES, Stream, pcg32
@@ -165,7 +166,7 @@ def emitter_table(scene: mi.Scene, probes: int = 1024, aim: Aim | None = None) -
     u1 = mi.Point2f(mi.radical_inverse_2(k, mi.UInt32(0)), mi.sobol_2(k, mi.UInt32(0)))
     u2 = mi.Point2f(mi.radical_inverse_2(k, mi.UInt32(0x5BD1E995)), mi.sobol_2(k, mi.UInt32(0x1B873593)))
     _, weight = ptr.sample_ray(0.0, 0.5, u1, u2, mi.Bool(True))
-    lum = mi.luminance(weight) if dr.size_v(mi.Spectrum) == 3 else weight[0]
+    lum = luminance(weight)
     lum = dr.select(dr.isfinite(lum), dr.maximum(lum, 0.0), 0.0)
     power = np.array(dr.block_reduce(dr.ReduceOp.Add, lum, probes), dtype=np.float64) / probes
     if aim is not None:

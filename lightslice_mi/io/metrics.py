@@ -12,6 +12,7 @@ import warnings
 
 import numpy as np
 
+from lightslice_mi.core.color import LUMINANCE_WEIGHTS
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io.exr import as_rgb
 
@@ -21,7 +22,6 @@ __all__ = [
     "REC709",
     "all_metrics",
     "avg_relative_error",
-    "channel_luminance",
     "ciede2000",
     "error_heatmap",
     "l2_error",
@@ -32,8 +32,9 @@ __all__ = [
     "rmse",
 ]
 
-#: Rec. 709 / sRGB luminance weights (linear RGB -> Y).
-REC709 = np.array([0.2126, 0.7152, 0.0722])
+#: Rec. 709 / sRGB luminance weights (linear RGB -> Y), the package's one set
+#: (:mod:`lightslice_mi.core.color`).
+REC709 = LUMINANCE_WEIGHTS
 #: Default luminance floor of :func:`relative_error_map`, as a fraction of the reference's mean luminance.
 FLOOR_FRACTION = 1e-2
 #: Relative error that maps to the top of the heatmap colour scale (20 %).
@@ -49,14 +50,8 @@ def _pair(img, ref) -> tuple[np.ndarray, np.ndarray]:
 
 
 def luminance(img) -> np.ndarray:
-    """Per-pixel luminance Y = 0.2126 R + 0.7152 G + 0.0722 B (Rec. 709), float64 H x W."""
+    """Per-pixel luminance Y (Rec. 709 weights, :mod:`lightslice_mi.core.color`), float64 H x W."""
     return as_rgb(img, dtype=np.float64) @ REC709
-
-
-def channel_luminance(values) -> np.ndarray:
-    """Luminance of a (channels, n) array of Dr.Jit spectra (RGB: Rec. 709 weights; mono: the channel)."""
-    v = np.asarray(values, dtype=np.float64)
-    return REC709 @ v if v.shape[0] == 3 else v[0]
 
 
 def relative_floor(ref, fraction: float = FLOOR_FRACTION) -> float:

@@ -41,22 +41,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.core.color import luminance_np
+from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.core.vpl import VPLKind, VPLs
 
 #: Marker of "no child" in the Dr.Jit copy of the tree.
 INVALID = 0xFFFFFFFF
-
-
-def luminance_np(c: np.ndarray) -> np.ndarray:
-    """Y of RGB rows (n, 3); the value itself for mono (n, 1)."""
-    if c.shape[1] == 3:
-        return c @ np.array([0.212671, 0.715160, 0.072169])
-    return c[:, 0]
-
-
-def luminance(c: mi.Spectrum) -> mi.Float:
-    """Y of a Dr.Jit Spectrum (RGB or mono)."""
-    return mi.luminance(c) if dr.size_v(mi.Spectrum) == 3 else c[0]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -554,7 +544,7 @@ def build_light_tree(vpl: dict[str, np.ndarray], normal_scale: float, seed: int 
     n = len(kind)
     if n == 0:
         raise ValueError("build_light_tree: no VPLs")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x11C7]))
+    rng = numpy_rng(seed, Stream.LIGHT_TREE)
     host = {k: np.asarray(vpl[k]) for k in ("p", "normal", "intensity", "e", "sd", "sg", "lobe", "two_sided")}
     host["intensity"] = np.maximum(host["intensity"].astype(np.float64), 0.0)
     host["w"] = np.maximum(luminance_np(host["intensity"] * host["e"]), 0.0)

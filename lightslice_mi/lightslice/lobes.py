@@ -45,11 +45,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightcuts.tree import luminance
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
 LOBE_ANGLES = (0.02, 0.04, 0.06, 0.09, 0.13)
