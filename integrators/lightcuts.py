@@ -40,11 +40,10 @@ none when that child's bound is zero. The cut starts at a virtual node above the
 
 Per-sample cuts, not multidimensional lightcuts (Walter et al. 2006): MDLC builds a gather tree over the
 samples of a pixel and refines (gather node, light node) pairs. Even if all s samples of a pixel could
-share the largest of their s per-sample cuts, the ray count would drop by sum_s cut_s / max_s cut_s:
-measured 1.92x at 2 spp and 3.73x at 4 spp (staircase2, Cornell box), 1x at 1 spp, before MDLC's looser
-gather-cluster bounds (material, cosine and distance over a box of gather points) take part of it back.
-At the 1-4 spp of this project's renders the gain is therefore bounded by those factors; Walter et al.
-report large gains at 32-256 samples per pixel.
+share the largest of their s per-sample cuts, the ray count would drop by sum_s cut_s / max_s cut_s,
+at most s and 1 at 1 spp, before MDLC's looser gather-cluster bounds (material, cosine and distance over
+a box of gather points) take part of it back; at the 1-4 spp of this project's renders the gain is
+small (docs/design.md). Walter et al. report large gains at 32-256 samples per pixel.
 """
 
 from __future__ import annotations

@@ -97,15 +97,13 @@ def test_lobes_lower_glossy_error():
         img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000, "lobes": lobes}, seed=0)
         errs[lobes] = metrics.avg_relative_error(img, ref)
         assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
-    # measured 2.91 % with lobes, 6.21 % without (both with the default glossy_samples = 4)
     assert errs[True] <= 0.05 and errs[True] < 0.6 * errs[False], errs
 
 
 def test_near_full_budget_glossy_is_close_to_reference():
     # One column short of n on a glossy scene: the cone sums, the masked R and the K representatives
     # of the glossy gather points (their slots and 1/K weights) together stay unbiased and beat the
-    # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster; measured
-    # 2.3 % with lobes and K = 3, 3.0 % without either.)
+    # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster.)
     scene = load(STAIRCASE, 32, 18, 2, max_depth=8)
     # clamp 0.01 of the gather points' box: with only 800 VPLs a shorter clamp's 1/d^2 spikes make the
     # image mean too noisy for a 1 % bound

@@ -33,7 +33,7 @@ def test_global_illumination_mean_matches_path(scene_name, size):
     assert integ.last_stats["vpls_indirect"] > 0
     ref = render_mitsuba(scene, "path", spp=2048, max_depth=8, seed=5)
     ratio = metrics.mean_radiance_ratio(img, ref)
-    # The clamping loss at the default clamp is 0.3 % (Cornell box) and 1.9 % (Sponza); README.
+    # the clamp loses some energy in corners; the bound leaves room for it (docs/design.md)
     assert abs(ratio - 1) <= 0.03, f"{scene_name}: vpl / path mean radiance = {ratio:.4f}"
 
 

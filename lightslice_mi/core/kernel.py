@@ -241,8 +241,8 @@ class TransportMatrix:
         """Full rows A(row_idx, :) as a device tensor of shape (r, n, C), C = 3 (RGB) or 1 (mono).
 
         Each chunk is evaluated, then copied into the tensor's storage on the device, so the r x n
-        rows never make a round trip through host memory. (Scattering from inside the shadow-ray
-        kernel itself was measured 1.7x slower than this separate copy.)
+        rows never make a round trip through host memory (a scatter from inside the shadow-ray
+        kernel is slower: docs/design.md).
         """
         r, n = dr.width(row_idx), self.n
         channels = dr.size_v(mi.Spectrum)

@@ -55,10 +55,8 @@ from lightslice_mi.errors import LightsliceError
 LOBE_ANGLES = (0.02, 0.04, 0.06, 0.09, 0.13)
 #: A lobe is "near-specular" if its peak exceeds the smooth level by this factor.
 PEAK_GAIN = 4.0
-#: The cone ends at the first ring where the lobe's excess is at most this many times the smooth level.
-#: Measured on staircase2 (320x180, 4 spp, 100k VPLs; average relative error against ``vpl``): 1 or
-#: 3 -> 6.4 %, 8 -> 3.7 %, 20 -> 4.0 %, for about the same number of cone elements (most floor cones
-#: end at the widest ring either way; 8 adds the metal and the grazing highlights).
+#: The cone ends at the first ring where the lobe's excess is at most this many times the smooth level
+#: (docs/design.md, "Cone tail").
 LOBE_TAIL = 8.0
 #: Angle of the probes that measure the smooth level (with the normal).
 SMOOTH_ANGLE = 0.6
