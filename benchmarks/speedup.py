@@ -7,9 +7,9 @@ Per scene: the ``vpl`` reference and LightSlice at its defaults render the same 
 the sources it runs (everything but the LightSlice-only stages), so LightSlice can be re-measured
 without re-rendering the reference; ``--refs-only`` renders just the references. Reported: both times,
 the speedup, LightSlice's average relative error, its stage times, and the share of its time spent in
-ray tracing, estimated two ways: the time of its ray-tracing stages (slice sampling, reconstruction, the
-exact sums over near-specular lobes and the extra glossy samples, :mod:`lightslice_mi.lightslice.lobes`)
-over the total, and its shadow-ray count divided by the raw
+ray tracing, estimated two ways: the render record's ``tracing_share`` (the seconds of the kernel
+launches of every ray-tracing stage, :class:`lightslice_mi.core.stats.RenderStats`, over the total), and
+its shadow-ray count divided by the raw
 ``scene.ray_test`` throughput measured on the same gather points and VPLs.
 """
 
@@ -78,8 +78,6 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
     rows = min(A.m, max(1, (1 << 25) // A.n))
     rays, secs = raw_ray_test(A, rows)
     raw_rate = rays / secs
-    tracing = (tm["slice_sampling"] + tm["reconstruction"] + tm.get("lobes", 0.0)
-               + tm.get("glossy_samples", 0.0))
     row = {
         "scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": st["vpls"],
         "slices": st["slices"], "columns": st["columns"], "rays_per_pixel": st["rays_per_pixel"],
@@ -91,8 +89,8 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
         "lobes_s": tm.get("lobes", 0.0), "lobe_setup_s": tm.get("lobe_setup", 0.0),
         "lobe_gather_points": st.get("lobe_gather_points", 0),
         "lobe_elements": st.get("lobe_elements", 0), "glossy_samples_s": tm.get("glossy_samples", 0.0),
-        "glossy_sample_rays": st.get("glossy_sample_rays", 0),
-        "tracing_share_stages": tracing / t_ls,
+        "glossy_sample_rays": st.get("glossy_samples_rays", 0),
+        "tracing_share_stages": st["tracing_share"],
         "raw_Mrays_s": raw_rate / 1e6, "tracing_share_raw": st["shadow_rays"] / raw_rate / t_ls,
     }
     print(row, flush=True)

@@ -21,6 +21,7 @@ from lightslice_mi.core.gather import sample_gather_points
 from lightslice_mi.core.importance import select_vpls
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.region import camera_region
+from lightslice_mi.core.stats import RenderStats
 from lightslice_mi.core.usefulness import LOW_USEFULNESS, vpl_usefulness
 from lightslice_mi.core.vpl import generate_vpls
 from lightslice_mi.errors import LightsliceError
@@ -77,7 +78,7 @@ class ManyLightsIntegrator(ADIntegrator):
         props["max_depth"] = self.max_depth
         super().__init__(props)
         self.max_depth = self.properties["max_depth"]
-        self.last_stats: dict[str, Any] = {}
+        self.last_stats: RenderStats | dict[str, Any] = {}
         self.last_vpls = None
         self.last_gather = None
 
@@ -110,8 +111,9 @@ class ManyLightsIntegrator(ADIntegrator):
         seed = int(seed[0] if hasattr(seed, "__len__") else seed)
         film = sensor.film()
         progress = Progress(self.plugin_name)
-        stats: dict[str, Any] = {"integrator": self.plugin_name}
-        times: dict[str, float] = {}
+        record = RenderStats(self.plugin_name)
+        stats: dict[str, Any] = {}  # the integrator's own fields (RenderStats.extra)
+        times = record.times
         t_start = time.perf_counter()
 
         with dr.suspend_grad():
@@ -126,7 +128,6 @@ class ManyLightsIntegrator(ADIntegrator):
                 warn(f"{self.plugin_name}: the scene has no emitters: the image is black")
                 vpls = None
                 value = gp.emission
-                stats.update(vpls=0)
             else:
                 progress.update("VPLs", 0.0)
                 t0 = time.perf_counter()
@@ -142,25 +143,22 @@ class ManyLightsIntegrator(ADIntegrator):
                     pool = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
                     vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed)
                     useful = selection.usefulness
-                    stats.update(selection.summary(), vpl_importance_rays=pool.stats.elements)
+                    stats.update(selection.summary())
+                    record.add_kernel(pool.stats.by_stage)
                     times["vpl_importance"] = selection.seconds
                 A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
                 A.progress = progress.update
                 estimate = self.solve(A, seed, stats)
                 value = gp.emission + estimate
-                stats.update(vpls=vpls.count, vpls_direct=vpls.n_direct, vpls_indirect=vpls.n_indirect,
-                             light_paths=vpls.light_paths, region=region.summary(),
-                             clamp_distance=A.d_min,
-                             mean_estimate=float(np.mean(channel_luminance(estimate))),
-                             kernel_seconds=A.stats.seconds,
-                             kernel_by_stage={k: {"elements": e, "seconds": s}
-                                              for k, (e, s) in A.stats.by_stage.items()})
-                # Integrators that know which elements they skipped report their own ray count.
-                stats.setdefault("shadow_rays", A.stats.elements)
+                record.vpls, record.vpls_direct = vpls.count, vpls.n_direct
+                record.vpls_indirect, record.light_paths = vpls.n_indirect, vpls.light_paths
+                stats.update(region=region.summary(), clamp_distance=A.d_min,
+                             mean_estimate=float(np.mean(channel_luminance(estimate))))
                 if useful is None:
                     t0 = time.perf_counter()
                     useful = vpl_usefulness(A)
                     times["vpl_usefulness"] = time.perf_counter() - t0
+                record.add_kernel(A.stats.by_stage)
                 stats.update(useful.summary())
                 if useful.rows and useful.share < LOW_USEFULNESS:
                     warn(f"{self.plugin_name}: only {100 * useful.share:.1f} % of the VPLs reach any of "
@@ -185,10 +183,9 @@ class ManyLightsIntegrator(ADIntegrator):
         size = film.crop_size()
         pixels = int(size[0]) * int(size[1])
         times["total"] = time.perf_counter() - t_start
-        stats.update(pixels=pixels, spp=spp, gather_points=gp.m, times=times)
-        if "shadow_rays" in stats:
-            stats["rays_per_pixel"] = stats["shadow_rays"] / pixels
-        self.last_stats = stats
+        record.pixels, record.spp, record.gather_points = pixels, spp, gp.m
+        record.extra = stats
+        self.last_stats = record
         self.last_vpls = vpls
         self.last_gather = gp
         return image

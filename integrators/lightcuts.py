@@ -256,7 +256,6 @@ class LightcutsIntegrator(ManyLightsIntegrator):
         stats["max_cut"] = max_cut
         stats["error"] = self.error
         stats["tree_nodes"] = tree.num_nodes
-        stats["cut_rays"] = total_rays
         self.last_cut_sizes = sizes
         return out
 

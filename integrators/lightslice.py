@@ -136,7 +136,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         # 2. Slice sampling: R = rows of A at one random gather point per slice.
         t0 = time.perf_counter()
         reps = sample_representatives(slices, seed)
-        R = A.rows_tensor(reps, stage="slice sampling")
+        R = A.rows_tensor(reps, stage="slice_sampling")
         times["slice_sampling"] = time.perf_counter() - t0
 
         # 4b. Near-specular lobes: R's rows without the VPLs in their gather point's lobe cone K_i.
@@ -222,25 +222,17 @@ class LightSliceIntegrator(ManyLightsIntegrator):
                 return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
 
             all_g = np.nonzero(sid_np < r)[0]
-            vpl_pairs = cone_sums(A, vc, sid_np, v_start, v_cand, estimate, stage="vpl lobes",
+            vpl_pairs = cone_sums(A, vc, sid_np, v_start, v_cand, estimate, stage="vpl_lobes",
                                   pred=only_vc, gids=all_g)
             lobe_pairs += vpl_pairs
             times["vpl_lobes"] = time.perf_counter() - t0
-        extra_pairs = 0
         if K > 1 and c_max > 0:
             t0 = time.perf_counter()
-            extra_pairs = extra_representatives(
+            extra_representatives(
                 A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
                 exclude=in_vc if vc is not None else None)
             times["glossy_samples"] = time.perf_counter() - t0
 
-        # Shadow rays actually traced: R's rows plus each slice's rows x its clusters.
-        recon_rays = int(np.sum(slices.sizes.astype(np.int64) * clusters.num_clusters.astype(np.int64)))
-        extra_rays = 0
-        if extra_pairs:
-            gsl = np.asarray(slice_id)[glossy].astype(np.int64)
-            gsl = gsl[gsl < r]
-            extra_rays = int((K - 1) * clusters.num_clusters.astype(np.int64)[gsl].sum())
         stats.update(
             slices=r, rows=r, columns=self.columns, global_clusters=int(n_global),
             avg_clusters_per_slice=float(np.mean(clusters.num_clusters)) if r else 0.0,
@@ -248,10 +240,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             lobe_gather_points=cones.count if cones is not None else 0,
             lobe_elements=lobe_pairs, lobe_masked=masked,
             glossy_gather_points=int(len(glossy)) if K > 1 else 0, glossy_samples=K,
-            glossy_sample_rays=extra_rays,
-            shadow_rays=int(r) * A.n + recon_rays + lobe_pairs + extra_rays,
-            slice_sampling_rays=int(r) * A.n,
-            reconstruction_rays=recon_rays, clustering=clusters.stats, times=times,
+            clustering=clusters.stats, times=times,
         )
         self.last_slices = slices
         self.last_R = R

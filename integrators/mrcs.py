@@ -80,7 +80,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
 
         t0 = time.perf_counter()
         rows = stratified_rows(gp.grid, gp.spp, min(self.rows, gp.m), seed)
-        R = A.rows_tensor(mi.UInt32(rows), stage="row sampling")
+        R = A.rows_tensor(mi.UInt32(rows), stage="row_sampling")
         times["row_sampling"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -105,8 +105,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
 
         used = int(clusters.num_clusters[0]) if len(clusters.num_clusters) else 0
         stats.update(rows=len(rows), columns=self.columns, clusters=int(count), represented_clusters=used,
-                     shadow_rays=len(rows) * A.n + gp.m * used, row_sampling_rays=len(rows) * A.n,
-                     column_rays=gp.m * used, clustering=clusters.stats, times=times)
+                     clustering=clusters.stats, times=times)
         self.last_R = R
         self.last_assign = np.asarray(assign)
         return estimate

@@ -23,7 +23,7 @@ class VPLIntegrator(ManyLightsIntegrator):
     plugin_name = "vpl"
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
-        return A.row_sums(stage="brute force")
+        return A.row_sums(stage="brute_force")
 
 
 mi.register_integrator("vpl", lambda props: VPLIntegrator(props))

@@ -84,7 +84,7 @@ def test_default_budget_and_stats(cbox):
     assert st["error"] == 0.01 and st["max_cut"] == 1000
     assert 1 <= st["avg_cut_size"] <= 1000 and st["largest_cut"] <= 1000
     assert set(st["times"]) >= {"tree", "cuts", "gather", "vpls", "total"}
-    assert st["kernel_by_stage"]["cuts"]["elements"] == st["cut_rays"] == st["shadow_rays"]
+    assert st["kernel_by_stage"]["cuts"]["elements"] == st["cuts_rays"] == st["shadow_rays"]
     assert "error = 0.01" in str(integ) and "max_cut = 1000" in str(integ)
 
 

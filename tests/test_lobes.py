@@ -111,7 +111,7 @@ def test_near_full_budget_glossy_is_close_to_reference():
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 800, "max_depth": 8, "clamp": 0.01}, seed=3)
     img, integ = render(scene, {"type": "lightslice", "glossy_samples": 3, **common}, seed=3)
     st = integ.last_stats
-    assert st["glossy_gather_points"] > 0 and st["glossy_sample_rays"] > 0 and st["lobe_gather_points"] > 0
+    assert st["glossy_gather_points"] > 0 and st["glossy_samples_rays"] > 0 and st["lobe_gather_points"] > 0
     paper, _ = render(scene, {"type": "lightslice", "glossy_samples": 1, "lobes": False, **common}, seed=3)
     err, err_paper = metrics.avg_relative_error(img, ref), metrics.avg_relative_error(paper, ref)
     assert err < 0.025 and err < err_paper, (err, err_paper)

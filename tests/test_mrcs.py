@@ -32,7 +32,7 @@ def test_moderate_budget_real_scene():
     ratio = metrics.mean_radiance_ratio(img, ref)
     assert abs(ratio - 1) <= 0.05, f"MRCS mean radiance ratio {ratio:.4f}"
     st = integ.last_stats
-    assert st["rows"] == 300 and st["shadow_rays"] == st["row_sampling_rays"] + st["column_rays"]
+    assert st["rows"] == 300 and st["shadow_rays"] == st["row_sampling_rays"] + st["columns_rays"]
 
 
 @pytest.mark.parametrize("prop, value", [("rows", 0), ("columns", 0), ("num_vpls", 0), ("clamp", -1.0)])

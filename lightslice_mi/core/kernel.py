@@ -39,7 +39,8 @@ PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
 
 @dataclass
 class ElementStats:
-    """Counters of the work done by the kernel (elements = shadow rays requested)."""
+    """Counters of the work done by the kernel, per stage (elements = (row, column) pairs requested,
+    i.e. shadow rays; pairs a stage masks out are not counted)."""
 
     elements: int = 0
     launches: int = 0
@@ -199,6 +200,8 @@ class TransportMatrix:
         out = dr.zeros(mi.Spectrum, rows) if out is None else out
         if rows == 0 or cols_per_row == 0:
             return out
+        # pairs whose mask is set, counted in the same kernel: the shadow rays the stage requests
+        active_pairs = dr.zeros(mi.UInt32, rows)
         nk = min(cols_per_row, self.chunk)
         nr = max(1, min(rows, self.chunk // nk))
         total = rows * cols_per_row
@@ -218,17 +221,21 @@ class TransportMatrix:
                     if cur_k > 1 else value
                 target = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
                 dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-                dr.eval(out)
+                hits = dr.select(act, mi.UInt32(1), mi.UInt32(0))
+                hits = dr.block_reduce(dr.ReduceOp.Add, hits, cur_k, mode="symbolic") if cur_k > 1 else hits
+                dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hits, target)
+                dr.eval(out, active_pairs)
                 done += cur_r * cur_k
                 if self.progress is not None:
                     # dr.eval only queues the kernel: wait for it, so the bar shows finished work
                     dr.sync_thread()
                     self.progress(stage, done / total)
         dr.sync_thread()
-        self.stats.add(stage, total, time.perf_counter() - t0)
+        requested = int(np.sum(np.asarray(active_pairs, dtype=np.int64)))
+        self.stats.add(stage, requested, time.perf_counter() - t0)
         return out
 
-    def row_sums(self, stage: str = "brute force") -> mi.Spectrum:
+    def row_sums(self, stage: str = "brute_force") -> mi.Spectrum:
         """Exact I(i) = sum_j A(i, j) for all rows (the reference)."""
         n = self.n
 

@@ -322,7 +322,7 @@ def glossy_without_cone(gp: GatherPoints, cones: LobeCones | None) -> np.ndarray
 
 def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col: mi.UInt32,
                           rep_w: mi.Float, c_max: int, s: int, K: int, out: mi.Spectrum,
-                          invalid_slice: int, stage: str = "glossy samples", exclude=None) -> int:
+                          invalid_slice: int, stage: str = "glossy_samples", exclude=None) -> int:
     """Add representatives 1..K-1 of every cluster to the gather points ``gids``, each weighted 1/K.
 
     Sample t of a gather point uses representatives t + s q, q = 0..K-1, of the K s drawn per cluster
@@ -336,7 +336,7 @@ def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UIn
     S = s * K
     rows = max(1, CHUNK // per)
     gid_d = mi.UInt32(gids.astype(np.uint32))
-    done = 0
+    count = dr.zeros(mi.UInt32, len(gids))  # requested pairs per glossy gather point
     t0 = time.perf_counter()
     for g0 in range(0, len(gids), rows):
         cur = min(rows, len(gids) - g0)
@@ -360,8 +360,11 @@ def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UIn
         summed = dr.block_reduce(dr.ReduceOp.Add, value, per, mode="symbolic") if per > 1 else value
         target = dr.gather(mi.UInt32, gid_d, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))
         dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-        dr.eval(out)
-        done += cur * per
+        hits = dr.select(ok, mi.UInt32(1), mi.UInt32(0))
+        hits = dr.block_reduce(dr.ReduceOp.Add, hits, per, mode="symbolic") if per > 1 else hits
+        dr.scatter_reduce(dr.ReduceOp.Add, count, hits, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))
+        dr.eval(out, count)
     dr.sync_thread()
+    done = int(np.sum(np.asarray(count, dtype=np.int64)))
     A.stats.add(stage, done, time.perf_counter() - t0)
     return done
