@@ -2,38 +2,28 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.stats import timed
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
-from lightslice_mi.lightslice.clustering import PerSliceClusters, initial_clusters, refine_clusters
-from lightslice_mi.lightslice.lobes import (
-    cone_candidates,
-    cone_sums,
-    extra_representatives,
-    glossy_without_cone,
-    in_cone,
-    in_vpl_cone,
-    lobe_cones,
-    mask_rows,
-    vpl_cone_candidates,
-    vpl_lobe_cones,
+from lightslice_mi.lightslice.clustering import PerSliceClusters
+from lightslice_mi.lightslice.lobes import glossy_without_cone
+from lightslice_mi.lightslice.pipeline import (
+    LightSliceResult,
+    cluster_columns,
+    reconstruct,
+    refine_slices,
+    sample_slices,
+    slice_gather_points,
+    split_lobes,
 )
-from lightslice_mi.lightslice.slicing import (
-    INVALID_SLICE,
-    Slices,
-    build_slices,
-    embed_6d,
-    neighbors,
-    sample_representatives,
-)
+from lightslice_mi.lightslice.slicing import Slices
 
 
 class LightSliceIntegrator(ManyLightsIntegrator):
@@ -105,148 +95,68 @@ class LightSliceIntegrator(ManyLightsIntegrator):
 
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)
-        self.last_slices: Slices | None = None
-        self.last_R: mi.TensorXf | None = None
-        self.last_assign: np.ndarray | None = None
-        self.last_clusters: PerSliceClusters | None = None
+        self.last_result: LightSliceResult | None = None
 
     # ---------------------------------------------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         gp = A.gp
         times: dict[str, float] = {}
+        stats["times"] = times
         if self.columns >= A.n:
             # A budget of every column: each VPL is its own cluster with weight 1 in every slice,
             # i.e. the exact row sums; no slicing or clustering can do better.
-            t0 = time.perf_counter()
-            estimate = A.row_sums(stage="reconstruction")
-            times["reconstruction"] = time.perf_counter() - t0
-            stats.update(slices=0, rows=0, columns=self.columns, exact=True, times=times)
+            with timed(times, "reconstruction"):
+                estimate = A.row_sums(stage="reconstruction")
+            stats.update(slices=0, rows=0, columns=self.columns, exact=True)
             return estimate
 
-        # 1. Matrix slicing.
-        t0 = time.perf_counter()
-        extent = A.scene.bbox().extents()
-        scale = float(dr.mean(extent)) / 8.0 if A.scene.bbox().valid() else 1.0
-        x6 = embed_6d(gp.si.p, gp.si.sh_frame.n, gp.valid, scale)
-        max_size = self.max_slice_size or max(64, -(-gp.m // 300))
-        slices = build_slices(x6, gp.valid, max_size)
-        r = slices.count
-        times["slicing"] = time.perf_counter() - t0
-
-        # 2. Slice sampling: R = rows of A at one random gather point per slice.
-        t0 = time.perf_counter()
-        reps = sample_representatives(slices, seed)
-        R = A.rows_tensor(reps, stage="slice_sampling")
-        times["slice_sampling"] = time.perf_counter() - t0
-
-        # 4b. Near-specular lobes: R's rows without the VPLs in their gather point's lobe cone K_i.
-        t0 = time.perf_counter()
-        cones = lobe_cones(gp) if self.lobes else None
-        # ... and of the VPLs: gather points inside a glossy VPL's emission-lobe cone
-        vc = vpl_lobe_cones(A) if self.lobes else None
-        cones = cones if cones is not None and cones.count > 0 else None
-        vc = vc if vc is not None and vc.count > 0 else None
-        lobe_pairs = masked = 0
-        if cones is not None or vc is not None:
-            sid_np = np.asarray(slices.slice_id).astype(np.int64)
-            reps_np = np.asarray(reps).astype(np.int64)
-        if cones is not None:
-            c_start, cand = cone_candidates(A, cones, sid_np, r)
-            R, masked = mask_rows(A, cones, R, reps_np, c_start, cand)
-        if vc is not None:
-            v_start, v_cand = vpl_cone_candidates(A, vc, sid_np, r)
-
-            def in_vc(i, j, active=True):
-                return in_vpl_cone(A, vc, i, j, active)
-
-            R, m2 = mask_rows(A, vc, R, reps_np, v_start, v_cand, pred=in_vc)
-            masked += m2
-        times["lobe_setup"] = time.perf_counter() - t0
-
-        # 3. Initial (global) light clustering of the columns of R.
-        t0 = time.perf_counter()
-        n_init = max(1, int(round(self.initial_fraction * self.columns)))
-        assign, n_global = initial_clusters(R, n_init, seed)
-        times["initial_clustering"] = time.perf_counter() - t0
-
-        # 4. Per-slice refinement on L_i, all slices in lock step (+ representatives, step 5a).
-        t0 = time.perf_counter()
-        k = min(self.neighbors, max(r - 1, 0))
-        nb = neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
+        with timed(times, "slicing"):
+            slices, max_size = slice_gather_points(A, self.max_slice_size)
+        with timed(times, "slice_sampling"):
+            reduced = sample_slices(A, slices, seed)
+        lobes = None
+        with timed(times, "lobe_setup"):
+            if self.lobes:
+                reduced, lobes = split_lobes(A, slices, reduced)
+        with timed(times, "initial_clustering"):
+            initial = cluster_columns(reduced.R, int(round(self.initial_fraction * self.columns)), seed)
         # glossy gather points without a lobe cone average K = glossy_samples representatives per cluster
-        glossy = glossy_without_cone(gp, cones)
+        glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
         K = self.glossy_samples if len(glossy) else 1
-        extra = mi.Bool(False)
-        if K > 1:
-            extra = dr.zeros(mi.Bool, gp.m)
-            dr.scatter(extra, True, mi.UInt32(glossy.astype(np.uint32)))
-        clusters = refine_clusters(R, nb, assign, self.columns, seed, num_reps=gp.spp * K,
-                                   local_share=self.local_share)
-        times["refinement"] = time.perf_counter() - t0
+        with timed(times, "refinement"):
+            clusters, k = refine_slices(reduced.R, slices, initial, self.columns, self.neighbors, seed,
+                                        gp.spp * K, self.local_share)
+        estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, K, lobes, times)
 
-        # 5. Per-slice reconstruction: gather point i (sample t = i mod s) of slice S uses the t-th
-        # representative of each of S's clusters; only S's rows of those columns are traced.
-        t0 = time.perf_counter()
-        c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
-        slice_id = slices.slice_id
-        rep_col, rep_w = clusters.rep_col, clusters.rep_weight
-
-        def pairs(i: mi.UInt32, kk: mi.UInt32):
-            sl = dr.gather(mi.UInt32, slice_id, i)
-            ok = sl != INVALID_SLICE
-            t = i % dr.opaque(mi.UInt32, s)
-            slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
-            w = dr.gather(mi.Float, rep_w, slot, ok)
-            if K > 1:
-                w = dr.select(dr.gather(mi.Bool, extra, i), w * (1.0 / K), w)
-            j = dr.gather(mi.UInt32, rep_col, slot, ok)
-            if cones is not None:
-                # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
-                ok &= ~in_cone(A, cones, i, j, ok)
-            if vc is not None:
-                ok &= ~in_vc(i, j, ok)
-            return j, w, ok & (w > 0)
-
-        estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
-            else dr.zeros(mi.Spectrum, gp.m)
-        times["reconstruction"] = time.perf_counter() - t0
-        if cones is not None:
-            t0 = time.perf_counter()
-            lobe_pairs = cone_sums(A, cones, sid_np, c_start, cand, estimate)
-            times["lobes"] = time.perf_counter() - t0
-        if vc is not None:
-            t0 = time.perf_counter()
-
-            def only_vc(i, j):
-                hit = in_vc(i, j)
-                return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
-
-            all_g = np.nonzero(sid_np < r)[0]
-            vpl_pairs = cone_sums(A, vc, sid_np, v_start, v_cand, estimate, stage="vpl_lobes",
-                                  pred=only_vc, gids=all_g)
-            lobe_pairs += vpl_pairs
-            times["vpl_lobes"] = time.perf_counter() - t0
-        if K > 1 and c_max > 0:
-            t0 = time.perf_counter()
-            extra_representatives(
-                A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
-                exclude=in_vc if vc is not None else None)
-            times["glossy_samples"] = time.perf_counter() - t0
-
+        r = slices.count
         stats.update(
-            slices=r, rows=r, columns=self.columns, global_clusters=int(n_global),
+            slices=r, rows=r, columns=self.columns, global_clusters=initial.count,
             avg_clusters_per_slice=float(np.mean(clusters.num_clusters)) if r else 0.0,
             max_slice_size=max_size, neighbors=k, initial_fraction=self.initial_fraction,
-            lobe_gather_points=cones.count if cones is not None else 0,
-            lobe_elements=lobe_pairs, lobe_masked=masked,
+            lobe_gather_points=lobes.cones.count if lobes is not None and lobes.cones is not None else 0,
+            lobe_elements=lobe_pairs, lobe_masked=lobes.masked if lobes is not None else 0,
             glossy_gather_points=int(len(glossy)) if K > 1 else 0, glossy_samples=K,
-            clustering=clusters.stats, times=times,
+            clustering=clusters.stats,
         )
-        self.last_slices = slices
-        self.last_R = R
-        self.last_assign = np.asarray(assign)
-        self.last_clusters = clusters
+        self.last_result = LightSliceResult(slices, reduced, initial, clusters, lobes)
         return estimate
+
+    # results of the last render, for pictures and notebooks
+    @property
+    def last_slices(self) -> Slices | None:
+        return self.last_result.slices if self.last_result else None
+
+    @property
+    def last_R(self) -> mi.TensorXf | None:
+        return self.last_result.reduced.R if self.last_result else None
+
+    @property
+    def last_assign(self) -> np.ndarray | None:
+        return np.asarray(self.last_result.initial.assign) if self.last_result else None
+
+    @property
+    def last_clusters(self) -> PerSliceClusters | None:
+        return self.last_result.clusters if self.last_result else None
 
     # -- pictures ---------------------------------------------------------------------------------
     def slice_map(self) -> np.ndarray:

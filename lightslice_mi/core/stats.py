@@ -10,7 +10,9 @@ the integrator's own fields (slices, rows, clusters, cut sizes, ...) alongside.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -82,3 +84,13 @@ class RenderStats(Mapping):
 
     def __len__(self) -> int:
         return len(self.to_dict())
+
+
+@contextmanager
+def timed(times: dict[str, float], stage: str):
+    """Add the wall time of the ``with`` block to ``times[stage]``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        times[stage] = times.get(stage, 0.0) + time.perf_counter() - t0

@@ -1,0 +1,213 @@
+"""LightSlice's stages as typed steps (the paper's Figure 2), composed by the ``lightslice`` plugin.
+
+    slices   = slice_gather_points(A, max_slice_size)          # 1. matrix slicing: S_i
+    reduced  = sample_slices(A, slices, seed)                  # 2. slice sampling: R (r x n)
+    lobes    = split_lobes(A, slices, reduced)                 #    near-specular cones (not in the paper)
+    initial  = cluster_columns(reduced.R, n_initial, seed)     # 3. initial clustering: C_k^R
+    clusters = refine_slices(reduced.R, slices, initial, ...)  # 4. per-slice refinement: C_k^{L_i}
+    estimate = reconstruct(A, slices, clusters, lobes, ...)    # 5. per-slice reconstruction
+
+Each step takes and returns small records; :class:`LightSliceResult` keeps what pictures and benchmarks
+need from a render (slices, R, the clusters).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.lightslice.clustering import PerSliceClusters, initial_clusters, refine_clusters
+from lightslice_mi.lightslice.lobes import (
+    LobeCones,
+    cone_candidates,
+    cone_sums,
+    extra_representatives,
+    in_cone,
+    in_vpl_cone,
+    lobe_cones,
+    mask_rows,
+    vpl_cone_candidates,
+    vpl_lobe_cones,
+)
+from lightslice_mi.lightslice.slicing import (
+    INVALID_SLICE,
+    Slices,
+    build_slices,
+    embed_6d,
+    neighbors,
+    sample_representatives,
+)
+
+#: Normals enter the 6D slicing metric scaled by the scene's mean bounding-box extent / this.
+NORMAL_SCALE_DIVISOR = 8.0
+#: Automatic slice size: m / TARGET_SLICES gather points (the authors' rule), at least MIN_SLICE_SIZE.
+TARGET_SLICES = 300
+MIN_SLICE_SIZE = 64
+
+
+@dataclass
+class Reduced:
+    """The reduced matrix R: row i is the full row of A at ``reps[i]``, slice i's sampled gather point."""
+
+    R: mi.TensorXf
+    reps: mi.UInt32
+
+
+@dataclass
+class GlobalClusters:
+    """Initial clusters C_k^R of the columns of R: ``assign[j]`` in 0 .. count - 1."""
+
+    assign: mi.UInt32
+    count: int
+
+
+@dataclass
+class LobeSplit:
+    """Near-specular cones of gather points (``cones``) and of VPLs (``vpl_cones``), with the candidate
+    lists per slice; the pairs inside them are summed exactly, and masked out of R and of the
+    reconstruction."""
+
+    cones: LobeCones | None
+    vpl_cones: LobeCones | None
+    slice_ids: np.ndarray
+    c_start: np.ndarray | None = None
+    cand: np.ndarray | None = None
+    v_start: np.ndarray | None = None
+    v_cand: np.ndarray | None = None
+    masked: int = 0
+
+    def in_vpl_cone(self, A: TransportMatrix):
+        vc = self.vpl_cones
+        return None if vc is None else (lambda i, j, active=True: in_vpl_cone(A, vc, i, j, active))
+
+
+@dataclass
+class LightSliceResult:
+    """What one LightSlice render produced besides the image."""
+
+    slices: Slices
+    reduced: Reduced
+    initial: GlobalClusters
+    clusters: PerSliceClusters
+    lobes: LobeSplit | None
+
+
+def slice_gather_points(A: TransportMatrix, max_slice_size: int = 0) -> tuple[Slices, int]:
+    """Step 1: slices S_i of at most ``max_slice_size`` gather points (0 = the automatic rule)."""
+    gp = A.gp
+    bbox = A.scene.bbox()
+    scale = float(dr.mean(bbox.extents())) / NORMAL_SCALE_DIVISOR if bbox.valid() else 1.0
+    x6 = embed_6d(gp.si.p, gp.si.sh_frame.n, gp.valid, scale)
+    size = max_slice_size or max(MIN_SLICE_SIZE, -(-gp.m // TARGET_SLICES))
+    return build_slices(x6, gp.valid, size), size
+
+
+def sample_slices(A: TransportMatrix, slices: Slices, seed: int) -> Reduced:
+    """Step 2: one random gather point per slice; its row of A over all n VPLs is a row of R."""
+    reps = sample_representatives(slices, seed)
+    return Reduced(A.rows_tensor(reps, stage="slice_sampling"), reps)
+
+
+def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[Reduced, LobeSplit | None]:
+    """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`): R without the VPLs in each row's
+    gather-point cone or whose VPL cone holds it; None where the scene has no such lobes."""
+    cones, vc = lobe_cones(A.gp), vpl_lobe_cones(A)
+    cones = cones if cones is not None and cones.count > 0 else None
+    vc = vc if vc is not None and vc.count > 0 else None
+    if cones is None and vc is None:
+        return reduced, None
+    r = slices.count
+    split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64))
+    reps_np = np.asarray(reduced.reps).astype(np.int64)
+    R = reduced.R
+    if cones is not None:
+        split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
+        R, split.masked = mask_rows(A, cones, R, reps_np, split.c_start, split.cand)
+    if vc is not None:
+        split.v_start, split.v_cand = vpl_cone_candidates(A, vc, split.slice_ids, r)
+        R, masked = mask_rows(A, vc, R, reps_np, split.v_start, split.v_cand, pred=split.in_vpl_cone(A))
+        split.masked += masked
+    return Reduced(R, reduced.reps), split
+
+
+def cluster_columns(R: mi.TensorXf, count: int, seed: int) -> GlobalClusters:
+    """Step 3: the columns of R in ``count`` clusters by the cost of eqs. (1)-(2)."""
+    assign, n = initial_clusters(R, max(1, count), seed)
+    return GlobalClusters(assign, int(n))
+
+
+def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, columns: int, num_neighbors: int,
+                  seed: int, num_reps: int, local_share: float) -> tuple[PerSliceClusters, int]:
+    """Step 4: per slice, split C_k^R on L_i (its rows and its neighbours') up to ``columns`` clusters,
+    with ``num_reps`` representatives each; returns the clusters and the neighbour count used."""
+    r = slices.count
+    k = min(num_neighbors, max(r - 1, 0))
+    nb = neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
+    return refine_clusters(R, nb, initial.assign, columns, seed, num_reps=num_reps,
+                           local_share=local_share), k
+
+
+def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
+                K: int, lobes: LobeSplit | None, times: dict[str, float]) -> tuple[mi.Spectrum, int]:
+    """Step 5: gather point i (sample t = i mod s) of slice S uses the t-th representative of each of
+    S's clusters (glossy gather points ``glossy`` average K of them); only S's rows of those columns are
+    traced. Then the lobe cones' exact sums. Returns the estimate and the number of lobe pairs."""
+    import time
+
+    gp = A.gp
+    t0 = time.perf_counter()
+    c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
+    slice_id = slices.slice_id
+    rep_col, rep_w = clusters.rep_col, clusters.rep_weight
+    cones = lobes.cones if lobes is not None else None
+    in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
+    extra = mi.Bool(False)
+    if K > 1:
+        extra = dr.zeros(mi.Bool, gp.m)
+        dr.scatter(extra, True, mi.UInt32(glossy.astype(np.uint32)))
+
+    def pairs(i: mi.UInt32, kk: mi.UInt32):
+        sl = dr.gather(mi.UInt32, slice_id, i)
+        ok = sl != INVALID_SLICE
+        t = i % dr.opaque(mi.UInt32, s)
+        slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
+        w = dr.gather(mi.Float, rep_w, slot, ok)
+        if K > 1:
+            w = dr.select(dr.gather(mi.Bool, extra, i), w * (1.0 / K), w)
+        j = dr.gather(mi.UInt32, rep_col, slot, ok)
+        if cones is not None:
+            # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
+            ok &= ~in_cone(A, cones, i, j, ok)
+        if in_vc is not None:
+            ok &= ~in_vc(i, j, ok)
+        return j, w, ok & (w > 0)
+
+    estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
+        else dr.zeros(mi.Spectrum, gp.m)
+    times["reconstruction"] = time.perf_counter() - t0
+    lobe_pairs = 0
+    if cones is not None:
+        t0 = time.perf_counter()
+        lobe_pairs = cone_sums(A, cones, lobes.slice_ids, lobes.c_start, lobes.cand, estimate)
+        times["lobes"] = time.perf_counter() - t0
+    if in_vc is not None:
+        t0 = time.perf_counter()
+
+        def only_vc(i, j):
+            hit = in_vc(i, j)
+            return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
+
+        all_g = np.nonzero(lobes.slice_ids < slices.count)[0]
+        lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand, estimate,
+                                stage="vpl_lobes", pred=only_vc, gids=all_g)
+        times["vpl_lobes"] = time.perf_counter() - t0
+    if K > 1 and c_max > 0:
+        t0 = time.perf_counter()
+        extra_representatives(A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
+                              exclude=in_vc)
+        times["glossy_samples"] = time.perf_counter() - t0
+    return estimate, lobe_pairs
