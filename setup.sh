@@ -17,7 +17,7 @@ LLVM_PKG="libllvm19"
 say() { printf 'setup.sh: %s\n' "$*"; }
 die() { printf 'setup.sh: error: %s\n' "$*" >&2; exit 1; }
 
-# Run lightslice_mi/_llvm.py's selection without importing the package (its __init__ imports drjit).
+# Run lightslice_mi/backend/llvm.py's selection without importing the package (its __init__ imports drjit).
 # $1 = "system" to ignore DRJIT_LIBLLVM_PATH (is any good libLLVM installed?), "env" to honour it.
 select_llvm() {
     local mode="$1" py="$PYTHON"

@@ -1,4 +1,4 @@
-"""Light clustering (lightslice_mi/clustering.py): initial clustering, per-slice refinement and
+"""Light clustering (lightslice_mi/lightslice/clustering.py): initial clustering, per-slice refinement and
 representatives, checked against numpy references and the estimator's invariants on synthetic
 transport matrices with local structure."""
 

@@ -1,4 +1,4 @@
-"""libLLVM selection (lightslice_mi/_llvm.py), tested without importing drjit.
+"""libLLVM selection (lightslice_mi/backend/llvm.py), tested without importing drjit.
 
 ``lightslice_mi.backend.llvm`` is loaded under a stub ``lightslice_mi`` package so that the real
 ``lightslice_mi/__init__.py`` (which imports drjit) does not run. Most tests use fake files in temporary
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LIB14 = Path("/usr/lib/x86_64-linux-gnu/libLLVM-14.so.1")
 LIB19 = Path("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1")
 
-# Loads _llvm without running lightslice_mi/__init__.py; then runs the test's code.
+# Loads backend/llvm.py without running lightslice_mi/__init__.py; then runs the test's code.
 _PRELUDE = textwrap.dedent(
     f"""
     import os, sys, types
@@ -36,7 +36,7 @@ _PRELUDE = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def llvm():
-    """The _llvm module, imported under a stub package; sys.modules restored afterwards."""
+    """The backend.llvm module, imported under a stub package; sys.modules restored afterwards."""
     saved = {k: v for k, v in sys.modules.items() if k == "lightslice_mi" or k.startswith("lightslice_mi.")}
     for k in saved:
         del sys.modules[k]

@@ -1,4 +1,4 @@
-"""Matrix Slicing and Slice Sampling (lightslice_mi/slicing.py) against numpy references."""
+"""Matrix Slicing and Slice Sampling (lightslice_mi/lightslice/slicing.py) against numpy references."""
 
 from __future__ import annotations
 
