@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import importlib
 
-from ._llvm import LightsliceLLVMError, select_libllvm
+from lightslice_mi.backend.llvm import LightsliceLLVMError, select_libllvm
 
 try:
     select_libllvm()
@@ -66,10 +66,7 @@ def register() -> list[str]:
     if _registered_variant is not None:
         importlib.reload(base)
     for name, module in INTEGRATORS.items():
-        try:
-            mod = importlib.import_module(f".integrators.{module}", __name__)
-        except ModuleNotFoundError:
-            continue
+        mod = importlib.import_module(f".integrators.{module}", __name__)
         if _registered_variant is not None:
             importlib.reload(mod)
         names.append(name)

@@ -1,4 +1,4 @@
-"""Light clustering (lightslice_mi/clustering.py): initial clustering, per-slice refinement and
+"""Light clustering (lightslice_mi/lightslice/clustering.py): initial clustering, per-slice refinement and
 representatives, checked against numpy references and the estimator's invariants on synthetic
 transport matrices with local structure."""
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import lightslice_mi  # noqa: F401  (selects libLLVM before drjit is used)
-from lightslice_mi import clustering as CL
-from lightslice_mi import metrics
-from lightslice_mi import slicing as SL
 from lightslice_mi.errors import LightsliceError
+from lightslice_mi.io import metrics
+from lightslice_mi.lightslice import clustering as CL
+from lightslice_mi.lightslice import slicing as SL
 
 mi.set_variant("llvm_ad_rgb")
 

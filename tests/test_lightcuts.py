@@ -1,4 +1,4 @@
-"""Lightcuts: light tree (lightslice_mi.lighttree) and the ``lightcuts`` integrator.
+"""Lightcuts: light tree (lightslice_mi.lightcuts.tree) and the ``lightcuts`` integrator.
 
 Every image is compared with the brute-force ``vpl`` integrator rendered from the *same loaded scene*
 and seed: Mitsuba may order a scene's emitters differently from one load to the next, which changes
@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 
 import lightslice_mi  # noqa: F401  (LLVM, variant, plugin registration)
-from lightslice_mi import lighttree as lt
+from lightslice_mi.core.color import luminance_np
+from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.vpl import VPLKind
+from lightslice_mi.lightcuts import tree as lt
 
 SCENES = "/work/shared/scenes"
 CBOX = f"{SCENES}/cbox/cbox.xml"
@@ -83,7 +84,7 @@ def test_default_budget_and_stats(cbox):
     assert st["error"] == 0.01 and st["max_cut"] == 1000
     assert 1 <= st["avg_cut_size"] <= 1000 and st["largest_cut"] <= 1000
     assert set(st["times"]) >= {"tree", "cuts", "gather", "vpls", "total"}
-    assert st["kernel_by_stage"]["cuts"]["elements"] == st["cut_rays"] == st["shadow_rays"]
+    assert st["kernel_by_stage"]["cuts"]["elements"] == st["cuts_rays"] == st["shadow_rays"]
     assert "error = 0.01" in str(integ) and "max_cut = 1000" in str(integ)
 
 
@@ -208,7 +209,7 @@ def test_tree_structure(middle):
             stack += [T.left[k], T.left[k] + 1]
     # Every VPL is exactly one reachable leaf.
     assert sorted(T.rep[leaves & reachable]) == list(range(n))
-    w = lt.luminance_np(v["intensity"])
+    w = luminance_np(v["intensity"])
     assert T.weight[T.root] == pytest.approx(w.sum())
     inner = np.nonzero((T.left >= 0) & reachable & (np.arange(T.num_nodes) != T.root))[0]
     for k in inner:
@@ -247,7 +248,7 @@ def test_representative_probability_is_proportional_to_weight():
     for seed in range(trials):
         T = lt.build_light_tree(v, normal_scale=0.3, seed=seed)
         counts[T.rep[T.root]] += 1
-    w = lt.luminance_np(v["intensity"])
+    w = luminance_np(v["intensity"])
     expected = w / w.sum() * trials
     assert np.all(np.abs(counts - expected) < 5 * np.sqrt(expected) + 5)
 
@@ -264,11 +265,10 @@ def test_build_speed_and_size():
 
 def test_bounds_are_conservative_for_diffuse_cornell_box(cbox):
     """node bound >= exact unshadowed cluster sum, for every node and a few gather points."""
+    from lightslice_mi.core.gather import sample_gather_points
+    from lightslice_mi.core.kernel import TransportMatrix
+    from lightslice_mi.core.vpl import generate_vpls
     from lightslice_mi.integrators.lightcuts import Receivers, node_bound
-
-    from lightslice_mi.gather import sample_gather_points
-    from lightslice_mi.kernel import TransportMatrix
-    from lightslice_mi.vpl import generate_vpls
 
     scene, _ = cbox
     integ = lightcuts(num_vpls=1000, max_depth=3)

@@ -1,6 +1,6 @@
-"""libLLVM selection (lightslice_mi/_llvm.py), tested without importing drjit.
+"""libLLVM selection (lightslice_mi/backend/llvm.py), tested without importing drjit.
 
-``lightslice_mi._llvm`` is loaded under a stub ``lightslice_mi`` package so that the real
+``lightslice_mi.backend.llvm`` is loaded under a stub ``lightslice_mi`` package so that the real
 ``lightslice_mi/__init__.py`` (which imports drjit) does not run. Most tests use fake files in temporary
 directories; tests that need the machine's real libLLVM 14 / 19 skip when those are not installed.
 """
@@ -22,21 +22,21 @@ ROOT = Path(__file__).resolve().parents[1]
 LIB14 = Path("/usr/lib/x86_64-linux-gnu/libLLVM-14.so.1")
 LIB19 = Path("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1")
 
-# Loads _llvm without running lightslice_mi/__init__.py; then runs the test's code.
+# Loads backend/llvm.py without running lightslice_mi/__init__.py; then runs the test's code.
 _PRELUDE = textwrap.dedent(
     f"""
     import os, sys, types
     pkg = types.ModuleType("lightslice_mi")
     pkg.__path__ = [{str(ROOT / "lightslice_mi")!r}]
     sys.modules["lightslice_mi"] = pkg
-    from lightslice_mi._llvm import select_libllvm
+    from lightslice_mi.backend.llvm import select_libllvm
     """
 )
 
 
 @pytest.fixture(scope="module")
 def llvm():
-    """The _llvm module, imported under a stub package; sys.modules restored afterwards."""
+    """The backend.llvm module, imported under a stub package; sys.modules restored afterwards."""
     saved = {k: v for k, v in sys.modules.items() if k == "lightslice_mi" or k.startswith("lightslice_mi.")}
     for k in saved:
         del sys.modules[k]
@@ -44,7 +44,7 @@ def llvm():
     pkg.__path__ = [str(ROOT / "lightslice_mi")]
     sys.modules["lightslice_mi"] = pkg
     try:
-        import lightslice_mi._llvm as mod
+        import lightslice_mi.backend.llvm as mod
 
         # other test modules import drjit into this process; these tests exercise the normal path
         mod._drjit_imported = lambda: False

@@ -1,4 +1,4 @@
-"""Near-specular lobes summed exactly (lightslice_mi.lobes): the split of the row sums is exact and
+"""Near-specular lobes summed exactly (lightslice_mi.lightslice.lobes): the split of the row sums is exact and
 lowers LightSlice's error on a glossy scene."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import mitsuba as mi
 import numpy as np
 from conftest import load, render
 
-from lightslice_mi import metrics
-from lightslice_mi.kernel import TransportMatrix
-from lightslice_mi.lobes import (
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.io import metrics
+from lightslice_mi.lightslice.lobes import (
     cone_candidates,
     cone_sums,
     in_cone,
@@ -97,15 +97,13 @@ def test_lobes_lower_glossy_error():
         img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000, "lobes": lobes}, seed=0)
         errs[lobes] = metrics.avg_relative_error(img, ref)
         assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
-    # measured 2.91 % with lobes, 6.21 % without (both with the default glossy_samples = 4)
     assert errs[True] <= 0.05 and errs[True] < 0.6 * errs[False], errs
 
 
 def test_near_full_budget_glossy_is_close_to_reference():
     # One column short of n on a glossy scene: the cone sums, the masked R and the K representatives
     # of the glossy gather points (their slots and 1/K weights) together stay unbiased and beat the
-    # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster; measured
-    # 2.3 % with lobes and K = 3, 3.0 % without either.)
+    # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster.)
     scene = load(STAIRCASE, 32, 18, 2, max_depth=8)
     # clamp 0.01 of the gather points' box: with only 800 VPLs a shorter clamp's 1/d^2 spikes make the
     # image mean too noisy for a 1 % bound
@@ -117,7 +115,7 @@ def test_near_full_budget_glossy_is_close_to_reference():
                             "vpl_candidates": 1}, seed=3)
     img, integ = render(scene, {"type": "lightslice", "glossy_samples": 3, **common}, seed=3)
     st = integ.last_stats
-    assert st["glossy_gather_points"] > 0 and st["glossy_sample_rays"] > 0 and st["lobe_gather_points"] > 0
+    assert st["glossy_gather_points"] > 0 and st["glossy_samples_rays"] > 0 and st["lobe_gather_points"] > 0
     paper, _ = render(scene, {"type": "lightslice", "glossy_samples": 1, "lobes": False, **common}, seed=3)
     err, err_paper = metrics.avg_relative_error(img, ref), metrics.avg_relative_error(paper, ref)
     assert err < 0.025 and err < err_paper, (err, err_paper)

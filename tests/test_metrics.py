@@ -1,4 +1,4 @@
-"""Image metrics, EXR/PNG I/O and the compare command (lightslice_mi.metrics / imageio / compare)."""
+"""Image metrics, EXR/PNG I/O and the compare command (lightslice_mi.io.metrics / imageio / compare)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from lightslice_mi import compare as cmp
-from lightslice_mi import imageio, metrics
 from lightslice_mi.errors import LightsliceError
+from lightslice_mi.io import compare as cmp
+from lightslice_mi.io import exr as imageio
+from lightslice_mi.io import metrics
 
 
 @pytest.fixture
@@ -53,7 +54,7 @@ def test_relative_error_is_exposure_invariant_and_floored(ref):
 
 def test_luminance_rec709():
     px = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]])
-    np.testing.assert_allclose(metrics.luminance(px)[0], [0.2126, 0.7152, 0.0722, 1.0])
+    np.testing.assert_allclose(metrics.luminance(px)[0], [0.212671, 0.715160, 0.072169, 1.0])
 
 
 def test_l2_and_rmse_values():

@@ -45,20 +45,18 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .errors import LightsliceError
-from .gather import GatherPoints
-from .kernel import TransportMatrix
-from .lighttree import luminance
-from .vpl import VPLKind
+from lightslice_mi.core.color import luminance
+from lightslice_mi.core.gather import GatherPoints
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.vpl import VPLKind
+from lightslice_mi.errors import LightsliceError
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
 LOBE_ANGLES = (0.02, 0.04, 0.06, 0.09, 0.13)
 #: A lobe is "near-specular" if its peak exceeds the smooth level by this factor.
 PEAK_GAIN = 4.0
-#: The cone ends at the first ring where the lobe's excess is at most this many times the smooth level.
-#: Measured on staircase2 (320x180, 4 spp, 100k VPLs; average relative error against ``vpl``): 1 or
-#: 3 -> 6.4 %, 8 -> 3.7 %, 20 -> 4.0 %, for about the same number of cone elements (most floor cones
-#: end at the widest ring either way; 8 adds the metal and the grazing highlights).
+#: The cone ends at the first ring where the lobe's excess is at most this many times the smooth level
+#: (docs/design.md, "Cone tail").
 LOBE_TAIL = 8.0
 #: Angle of the probes that measure the smooth level (with the normal).
 SMOOTH_ANGLE = 0.6
@@ -324,7 +322,7 @@ def glossy_without_cone(gp: GatherPoints, cones: LobeCones | None) -> np.ndarray
 
 def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col: mi.UInt32,
                           rep_w: mi.Float, c_max: int, s: int, K: int, out: mi.Spectrum,
-                          invalid_slice: int, stage: str = "glossy samples", exclude=None) -> int:
+                          invalid_slice: int, stage: str = "glossy_samples", exclude=None) -> int:
     """Add representatives 1..K-1 of every cluster to the gather points ``gids``, each weighted 1/K.
 
     Sample t of a gather point uses representatives t + s q, q = 0..K-1, of the K s drawn per cluster
@@ -338,7 +336,7 @@ def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UIn
     S = s * K
     rows = max(1, CHUNK // per)
     gid_d = mi.UInt32(gids.astype(np.uint32))
-    done = 0
+    count = dr.zeros(mi.UInt32, len(gids))  # requested pairs per glossy gather point
     t0 = time.perf_counter()
     for g0 in range(0, len(gids), rows):
         cur = min(rows, len(gids) - g0)
@@ -362,8 +360,11 @@ def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UIn
         summed = dr.block_reduce(dr.ReduceOp.Add, value, per, mode="symbolic") if per > 1 else value
         target = dr.gather(mi.UInt32, gid_d, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))
         dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-        dr.eval(out)
-        done += cur * per
+        hits = dr.select(ok, mi.UInt32(1), mi.UInt32(0))
+        hits = dr.block_reduce(dr.ReduceOp.Add, hits, per, mode="symbolic") if per > 1 else hits
+        dr.scatter_reduce(dr.ReduceOp.Add, count, hits, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))
+        dr.eval(out, count)
     dr.sync_thread()
+    done = int(np.sum(np.asarray(count, dtype=np.int64)))
     A.stats.add(stage, done, time.perf_counter() - t0)
     return done

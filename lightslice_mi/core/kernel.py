@@ -4,8 +4,8 @@
 
 with beta_i the camera-path weight of gather point i, f_i its BSDF (Mitsuba's ``eval`` includes the
 cosine), G the clamped geometry term 1 / max(d^2, d_min^2) (1 for directional VPLs), E_j the VPL's
-emission towards the gather point (:class:`~lightslice_mi.vpl.VPLKind`) and V a shadow ray.
-d_min = ``clamp`` x the diagonal of the box the gather points fill (:mod:`lightslice_mi.region`), so the
+emission towards the gather point (:class:`~lightslice_mi.core.vpl.VPLKind`) and V a shadow ray.
+d_min = ``clamp`` x the diagonal of the box the gather points fill (:mod:`lightslice_mi.core.region`), so the
 clamp means the same length inside a room whether or not a large site or sky dome surrounds it: clamping
 bounds the 1/d^2 spike next to VPLs at the price of some lost energy in corners.
 
@@ -25,11 +25,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .errors import LightsliceError
-from .gather import GatherPoints
-from .lighttree import luminance
-from .region import camera_region
-from .vpl import VPLKind, VPLs
+from lightslice_mi.core.color import luminance
+from lightslice_mi.core.gather import GatherPoints
+from lightslice_mi.core.region import camera_region
+from lightslice_mi.core.vpl import VPLKind, VPLs
+from lightslice_mi.errors import LightsliceError
 
 #: Default number of matrix elements per fused kernel launch.
 DEFAULT_CHUNK = 1 << 23
@@ -39,7 +39,8 @@ PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
 
 @dataclass
 class ElementStats:
-    """Counters of the work done by the kernel (elements = shadow rays requested)."""
+    """Counters of the work done by the kernel, per stage (elements = (row, column) pairs requested,
+    i.e. shadow rays; pairs a stage masks out are not counted)."""
 
     elements: int = 0
     launches: int = 0
@@ -68,7 +69,7 @@ class TransportMatrix:
         gp: gather points (rows).
         vpls: virtual point lights (columns).
         clamp: distance clamp as a fraction of the camera region's diagonal
-            (:attr:`lightslice_mi.region.CameraRegion.diagonal`).
+            (:attr:`lightslice_mi.core.region.CameraRegion.diagonal`).
         max_depth: longest path length; elements whose path would be longer are zero.
         chunk: elements per fused kernel launch.
     """
@@ -105,11 +106,10 @@ class TransportMatrix:
 
     # ------------------------------------------------------------------------------------------
     def element(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True,
-                visibility: bool = True, bsdf: bool = True) -> mi.Spectrum:
+                visibility: bool = True) -> mi.Spectrum:
         """A(i, j) for index arrays i, j (symbolic; nothing is evaluated here).
 
-        ``visibility=False`` drops V (used by lightcuts' bounds), ``bsdf=False`` replaces the gather
-        point's BSDF by its cosine |n_i . w| alone.
+        ``visibility=False`` drops V (used by lightcuts' bounds).
         """
         gp, vp = self.gp, self.vpls
         active = mi.Bool(active) & dr.gather(mi.Bool, gp.valid, i, active)
@@ -146,10 +146,7 @@ class TransportMatrix:
         if self.has_point:
             emit = dr.select(is_point, emit * self._point_emission(it, j, is_point), emit)
         active &= dr.any(emit > 0.0)
-        if bsdf:
-            f = self._gather_bsdf(i, w, active)
-        else:
-            f = mi.Spectrum(dr.abs(dr.dot(it.n, w)))
+        f = self._gather_bsdf(i, w, active)
         value = beta * f * emit * geom
         active &= dr.any(value > 0.0)
         if visibility:
@@ -203,6 +200,8 @@ class TransportMatrix:
         out = dr.zeros(mi.Spectrum, rows) if out is None else out
         if rows == 0 or cols_per_row == 0:
             return out
+        # pairs whose mask is set, counted in the same kernel: the shadow rays the stage requests
+        active_pairs = dr.zeros(mi.UInt32, rows)
         nk = min(cols_per_row, self.chunk)
         nr = max(1, min(rows, self.chunk // nk))
         total = rows * cols_per_row
@@ -222,17 +221,21 @@ class TransportMatrix:
                     if cur_k > 1 else value
                 target = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
                 dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-                dr.eval(out)
+                hits = dr.select(act, mi.UInt32(1), mi.UInt32(0))
+                hits = dr.block_reduce(dr.ReduceOp.Add, hits, cur_k, mode="symbolic") if cur_k > 1 else hits
+                dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hits, target)
+                dr.eval(out, active_pairs)
                 done += cur_r * cur_k
                 if self.progress is not None:
                     # dr.eval only queues the kernel: wait for it, so the bar shows finished work
                     dr.sync_thread()
                     self.progress(stage, done / total)
         dr.sync_thread()
-        self.stats.add(stage, total, time.perf_counter() - t0)
+        requested = int(np.sum(np.asarray(active_pairs, dtype=np.int64)))
+        self.stats.add(stage, requested, time.perf_counter() - t0)
         return out
 
-    def row_sums(self, stage: str = "brute force") -> mi.Spectrum:
+    def row_sums(self, stage: str = "brute_force") -> mi.Spectrum:
         """Exact I(i) = sum_j A(i, j) for all rows (the reference)."""
         n = self.n
 
@@ -241,12 +244,12 @@ class TransportMatrix:
 
         return self.accumulate(n, pairs, stage=stage)
 
-    def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows", bsdf: bool = True) -> mi.TensorXf:
+    def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows") -> mi.TensorXf:
         """Full rows A(row_idx, :) as a device tensor of shape (r, n, C), C = 3 (RGB) or 1 (mono).
 
         Each chunk is evaluated, then copied into the tensor's storage on the device, so the r x n
-        rows never make a round trip through host memory. (Scattering from inside the shadow-ray
-        kernel itself was measured 1.7x slower than this separate copy.)
+        rows never make a round trip through host memory (a scatter from inside the shadow-ray
+        kernel is slower: docs/design.md).
         """
         r, n = dr.width(row_idx), self.n
         channels = dr.size_v(mi.Spectrum)
@@ -258,7 +261,7 @@ class TransportMatrix:
         flat = dr.empty(mi.Float, r * n * channels)
         t0 = time.perf_counter()
         for row, i, j, done in self._full_row_tiles(row_idx):
-            value = self.element(i, j, True, bsdf=bsdf)
+            value = self.element(i, j, True)
             dr.eval(value)
             base = (row * dr.opaque(mi.UInt32, n) + j) * channels
             for c in range(channels):
@@ -330,7 +333,7 @@ class TransportMatrix:
                 j = idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
                 yield row, dr.gather(mi.UInt32, row_idx, row), j, (r0 + cur_r) / r
 
-    def rows(self, row_idx: mi.UInt32, stage: str = "rows", bsdf: bool = True) -> np.ndarray:
+    def rows(self, row_idx: mi.UInt32, stage: str = "rows") -> np.ndarray:
         """Full rows A(row_idx, :) as a float32 numpy array of shape (r, n, C) (see :meth:`rows_tensor`)."""
-        return np.asarray(self.rows_tensor(row_idx, stage, bsdf)).reshape(
+        return np.asarray(self.rows_tensor(row_idx, stage)).reshape(
             dr.width(row_idx), self.n, dr.size_v(mi.Spectrum))
