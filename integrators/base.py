@@ -13,6 +13,7 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+from lightslice_mi.integrators.properties import Prop, describe, parameter_table, read_props
 from mitsuba.ad.integrators.common import ADIntegrator
 
 from lightslice_mi import check_variant
@@ -25,7 +26,6 @@ from lightslice_mi.core.stats import RenderStats
 from lightslice_mi.core.usefulness import LOW_USEFULNESS, vpl_usefulness
 from lightslice_mi.core.vpl import generate_vpls
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.integrators.properties import Prop, describe, parameter_table, read_props
 from lightslice_mi.progress import Progress, warn
 
 #: Properties of every many-lights integrator.

@@ -54,12 +54,12 @@ from typing import Any
 
 import drjit as dr
 import mitsuba as mi
+from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
+from lightslice_mi.integrators.properties import Prop, parameter_table
 
 from lightslice_mi.backend.jit import set_llvm_block_size
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.kernel import TransportMatrix
-from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
-from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.lightcuts.tree import (
     INVALID,
     LOBE_RINGS,

@@ -6,11 +6,11 @@ from typing import Any
 
 import mitsuba as mi
 import numpy as np
+from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
+from lightslice_mi.integrators.properties import Prop, parameter_table
 
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
-from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
-from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.lightslice.clustering import PerSliceClusters
 from lightslice_mi.lightslice.lobes import glossy_without_cone

@@ -9,11 +9,11 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
+from lightslice_mi.integrators.properties import Prop, parameter_table
 
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream
-from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
-from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.io.pictures import matrix_picture
 from lightslice_mi.lightslice.clustering import (
     initial_clusters,

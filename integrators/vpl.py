@@ -5,10 +5,10 @@ from __future__ import annotations
 from typing import Any
 
 import mitsuba as mi
-
-from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import parameter_table
+
+from lightslice_mi.core.kernel import TransportMatrix
 
 
 class VPLIntegrator(ManyLightsIntegrator):
