@@ -42,6 +42,7 @@ import math
 import sys
 import time
 import traceback
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -193,7 +194,7 @@ class Render:
 
 
 def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
+    if isinstance(x, Mapping):  # dicts and the render's stats record
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
