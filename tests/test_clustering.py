@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import lightslice_mi  # noqa: F401  (selects libLLVM before drjit is used)
+from lightslice_mi.core.color import REFINEMENT_WEIGHTS
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.io import metrics
 from lightslice_mi.lightslice import clustering as CL
 from lightslice_mi.lightslice import slicing as SL
 
@@ -276,7 +276,7 @@ def test_local_share_weights_are_inverse_mixture_probabilities(scene):
     differs = 0
     for i in range(scene.r):
         # the local norms of the (default) luminance clustering
-        lum = scene.local(i).reshape(scene.n, -1, 3) @ metrics.REC709
+        lum = scene.local(i).reshape(scene.n, -1, 3) @ REFINEMENT_WEIGHTS
         lnorm = np.sqrt((lum**2).sum(1))
         q = (1 - a) * scene.gnorm / scene.gnorm.sum() + a * lnorm / lnorm.sum()
         lab = res.assignment[i]
@@ -301,7 +301,7 @@ def test_representative_draw_frequencies(local_share):
     col = res.rep_col.numpy().reshape(-1, res.c_max, S)
     devs = []
     for i in range(sc.r):
-        lum = sc.local(i).reshape(sc.n, -1, 3) @ metrics.REC709
+        lum = sc.local(i).reshape(sc.n, -1, 3) @ REFINEMENT_WEIGHTS
         lnorm = np.sqrt((lum**2).sum(1))
         q = (1 - local_share) * sc.gnorm / sc.gnorm.sum() + local_share * lnorm / lnorm.sum()
         lab = res.assignment[i]

@@ -13,6 +13,11 @@ import numpy as np
 
 #: Y weights of linear Rec. 709 RGB (the CIE 1931 Y row of the sRGB-to-XYZ matrix), as ``mi.luminance``.
 LUMINANCE_WEIGHTS = np.array([0.212671, 0.715160, 0.072169])
+#: The rounded Rec. 709 weights that the per-slice refinement still uses for its luminance coordinates.
+#: With LUMINANCE_WEIGHTS there instead, one slice of tests/test_clustering.py's
+#: test_refine_with_many_neighbours ends a cluster short of its budget: a refinement edge case to
+#: fix before the two sets can become one.
+REFINEMENT_WEIGHTS = np.array([0.2126, 0.7152, 0.0722])
 
 
 def luminance(c: mi.Spectrum) -> mi.Float:

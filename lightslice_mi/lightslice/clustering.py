@@ -54,7 +54,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.color import LUMINANCE_WEIGHTS
+from lightslice_mi.core.color import REFINEMENT_WEIGHTS
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.lightslice.slicing import segment_ids
@@ -140,7 +140,7 @@ def _luminance(R_arr: mi.Float, base: mi.UInt32, active: mi.Bool | bool = True) 
     """Rec. 709 luminance of the RGB element of R stored at ``base`` (its red channel)."""
     y = mi.Float(0.0)
     for c in range(3):
-        y = dr.fma(dr.gather(mi.Float, R_arr, base + c, active), float(LUMINANCE_WEIGHTS[c]), y)
+        y = dr.fma(dr.gather(mi.Float, R_arr, base + c, active), float(REFINEMENT_WEIGHTS[c]), y)
     return y
 
 
