@@ -3,7 +3,7 @@
     python -m benchmarks.interiors [--resolution 160x90] [--spp 4] [--scenes window_room/sunsky ...]
 
 Every integrator renders the same gather points and VPLs (same seed, 100k VPLs, max_depth 8); errors
-are average relative errors against the brute-force ``vpl`` image. Writes ``results/interiors_WxH.md``
+are average relative errors against the brute-force ``vpl`` image. Writes ``results/interiors_WxH[_Sspp].md``
 / ``.json``.
 """
 
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> None:
           "error = average relative error against the `vpl` image of the same gather points and VPLs.\n\n")
     md += md_table(rows, [("scene", "scene"), ("integrator", "integrator"), ("error", "avg rel. error (%)"),
                           ("ratio", "mean / vpl mean"), ("seconds", "time (s)"), ("vpl_seconds", "vpl (s)")])
-    write_results(f"interiors_{w}x{h}", data, md)
+    write_results(f"interiors_{w}x{h}" + ("" if args.spp == 4 else f"_{args.spp}spp"), data, md)
 
 
 if __name__ == "__main__":
