@@ -30,11 +30,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream, numpy_rng
-from lightslice_mi.core.usefulness import Usefulness
+from lightslice_mi.core.usefulness import Usefulness, usefulness_of
 from lightslice_mi.core.vpl import VPLs
 
 #: Pilot gather points for the importance Phi_j (each costs one shadow ray per candidate).
@@ -118,11 +117,7 @@ def select_vpls(candidates: TransportMatrix, n: int, seed: int,
     phi = candidates.column_sums(mi.UInt32(pick.astype(np.uint32)), STAGE) if len(pick) else np.zeros(m)
     kept, scale = choose(acceptance(phi, n, floor), n, numpy_rng(seed, Stream.VPL_IMPORTANCE))
     out = subset(vpls, kept, scale)
-    lit = phi[kept] > 0
-    power = channel_luminance(out.intensity)
-    total = float(power.sum())
-    useful = Usefulness(rows=len(pick), share=float(lit.mean()) if len(kept) else 0.0,
-                        power_share=float(power[lit].sum() / total) if total > 0 else 0.0)
+    useful = usefulness_of(phi[kept] > 0, out.intensity, len(pick))
     return out, Selection(candidates=m, kept=len(kept), pilot_rows=len(pick),
                           lit_share=float(np.mean(phi > 0)), seconds=time.perf_counter() - t0,
                           usefulness=useful if len(pick) else None)

@@ -202,34 +202,24 @@ class TransportMatrix:
             return out
         # pairs whose mask is set, counted in the same kernel: the shadow rays the stage requests
         active_pairs = dr.zeros(mi.UInt32, rows)
-        nk = min(cols_per_row, self.chunk)
-        nr = max(1, min(rows, self.chunk // nk))
         total = rows * cols_per_row
         done = 0
         t0 = time.perf_counter()
-        for r0 in range(0, rows, nr):
-            cur_r = min(nr, rows - r0)
-            for k0 in range(0, cols_per_row, nk):
-                cur_k = min(nk, cols_per_row - k0)
-                idx = dr.arange(mi.UInt32, cur_r * cur_k)
-                local_i = idx // dr.opaque(mi.UInt32, cur_k)
-                i = local_i + dr.opaque(mi.UInt32, r0)
-                k = idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
-                j, w, act = pairs(i, k)
-                value = self.element(i, j, act) * w
-                summed = dr.block_reduce(dr.ReduceOp.Add, value, cur_k, mode="symbolic") \
-                    if cur_k > 1 else value
-                target = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
-                dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-                hits = dr.select(act, mi.UInt32(1), mi.UInt32(0))
-                hits = dr.block_reduce(dr.ReduceOp.Add, hits, cur_k, mode="symbolic") if cur_k > 1 else hits
-                dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hits, target)
-                dr.eval(out, active_pairs)
-                done += cur_r * cur_k
-                if self.progress is not None:
-                    # dr.eval only queues the kernel: wait for it, so the bar shows finished work
-                    dr.sync_thread()
-                    self.progress(stage, done / total)
+        for r0, cur_r, cur_k, i, k in self._tiles(rows, cols_per_row):
+            j, w, act = pairs(i, k)
+            value = self.element(i, j, act) * w
+            summed = dr.block_reduce(dr.ReduceOp.Add, value, cur_k, mode="symbolic") if cur_k > 1 else value
+            target = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
+            dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
+            hits = dr.select(act, mi.UInt32(1), mi.UInt32(0))
+            hits = dr.block_reduce(dr.ReduceOp.Add, hits, cur_k, mode="symbolic") if cur_k > 1 else hits
+            dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hits, target)
+            dr.eval(out, active_pairs)
+            done += cur_r * cur_k
+            if self.progress is not None:
+                # dr.eval only queues the kernel: wait for it, so the bar shows finished work
+                dr.sync_thread()
+                self.progress(stage, done / total)
         dr.sync_thread()
         requested = int(np.sum(np.asarray(active_pairs, dtype=np.int64)))
         self.stats.add(stage, requested, time.perf_counter() - t0)
@@ -274,21 +264,6 @@ class TransportMatrix:
         self.stats.add(stage, r * n, time.perf_counter() - t0)
         return mi.TensorXf(flat, shape=(r, n, channels))
 
-    def column_hits(self, row_idx: mi.UInt32, stage: str) -> np.ndarray:
-        """Per column j, the number of rows i in ``row_idx`` with A(i, j) > 0 (uint32, shape (n,))."""
-        r, n = dr.width(row_idx), self.n
-        hits = dr.zeros(mi.UInt32, n)
-        if r == 0 or n == 0:
-            return np.zeros(n, np.uint32)
-        t0 = time.perf_counter()
-        for _, i, j, _ in self._full_row_tiles(row_idx):
-            positive = dr.any(self.element(i, j, True) > 0.0)
-            dr.scatter_reduce(dr.ReduceOp.Add, hits, mi.UInt32(1), j, positive)
-            dr.eval(hits)
-        dr.sync_thread()
-        self.stats.add(stage, r * n, time.perf_counter() - t0)
-        return np.array(hits, dtype=np.uint32)
-
     def column_sums(self, row_idx: mi.UInt32, stage: str) -> np.ndarray:
         """Per column j, sum over rows i in ``row_idx`` of the luminance of A(i, j) (float64, (n,)).
 
@@ -320,18 +295,26 @@ class TransportMatrix:
         Yields (local row, gather-point index i, column j, share of the rows done after this tile);
         offsets are opaque so every tile reuses one compiled kernel.
         """
-        r, n = dr.width(row_idx), self.n
-        nk = min(n, self.chunk)
-        nr = max(1, min(r, self.chunk // nk))
-        for r0 in range(0, r, nr):
-            cur_r = min(nr, r - r0)
-            for k0 in range(0, n, nk):
-                cur_k = min(nk, n - k0)
+        r = dr.width(row_idx)
+        for r0, cur_r, _, row, j in self._tiles(r, self.n):
+            yield row, dr.gather(mi.UInt32, row_idx, row), j, (r0 + cur_r) / r
+
+    def _tiles(self, rows: int, cols: int):
+        """Row-major tiles of at most ``chunk`` elements over rows x cols.
+
+        Yields (first row, rows, columns in the tile, row index, column index) with opaque offsets, so
+        every tile reuses one compiled kernel.
+        """
+        nk = min(cols, self.chunk)
+        nr = max(1, min(rows, self.chunk // nk))
+        for r0 in range(0, rows, nr):
+            cur_r = min(nr, rows - r0)
+            for k0 in range(0, cols, nk):
+                cur_k = min(nk, cols - k0)
                 idx = dr.arange(mi.UInt32, cur_r * cur_k)
                 local_i = idx // dr.opaque(mi.UInt32, cur_k)
-                row = local_i + dr.opaque(mi.UInt32, r0)
-                j = idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
-                yield row, dr.gather(mi.UInt32, row_idx, row), j, (r0 + cur_r) / r
+                yield (r0, cur_r, cur_k, local_i + dr.opaque(mi.UInt32, r0),
+                       idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0))
 
     def rows(self, row_idx: mi.UInt32, stage: str = "rows") -> np.ndarray:
         """Full rows A(row_idx, :) as a float32 numpy array of shape (r, n, C) (see :meth:`rows_tensor`)."""

@@ -40,15 +40,20 @@ class Usefulness:
                 "vpl_useful_rows": self.rows}
 
 
+def usefulness_of(lit: np.ndarray, intensity, rows: int) -> Usefulness:
+    """The shares of VPLs ``lit`` (bool per VPL: reaches a sampled row) and of their power."""
+    power = channel_luminance(intensity)
+    total = float(power.sum())
+    return Usefulness(rows=rows, share=float(lit.mean()) if len(lit) else 0.0,
+                      power_share=float(power[lit].sum() / total) if total > 0 else 0.0)
+
+
 def vpl_usefulness(A: TransportMatrix, rows: int = USEFULNESS_ROWS) -> Usefulness:
     """Sample ``rows`` valid gather points and count the VPLs that reach any of them."""
     valid = np.flatnonzero(np.asarray(A.gp.valid, dtype=bool))
     if len(valid) == 0 or A.n == 0:
         return Usefulness(rows=0, share=0.0, power_share=0.0)
     pick = numpy_rng(0, Stream.USEFULNESS).choice(valid, size=min(rows, len(valid)), replace=False)
-    hits = A.column_hits(mi.UInt32(np.sort(pick).astype(np.uint32)), STAGE) > 0
-    power = channel_luminance(A.vpls.intensity)
-    total = float(power.sum())
-    return Usefulness(rows=len(pick), share=float(hits.mean()),
-                      power_share=float(power[hits].sum() / total) if total > 0 else 0.0)
+    lit = A.column_sums(mi.UInt32(np.sort(pick).astype(np.uint32)), STAGE) > 0
+    return usefulness_of(lit, A.vpls.intensity, len(pick))
 

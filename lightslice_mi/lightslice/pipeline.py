@@ -20,6 +20,7 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.stats import timed
 from lightslice_mi.lightslice.clustering import PerSliceClusters, initial_clusters, refine_clusters
 from lightslice_mi.lightslice.lobes import (
     LobeCones,
@@ -156,10 +157,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     """Step 5: gather point i (sample t = i mod s) of slice S uses the t-th representative of each of
     S's clusters (glossy gather points ``glossy`` average K of them); only S's rows of those columns are
     traced. Then the lobe cones' exact sums. Returns the estimate and the number of lobe pairs."""
-    import time
-
     gp = A.gp
-    t0 = time.perf_counter()
     c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
     slice_id = slices.slice_id
     rep_col, rep_w = clusters.rep_col, clusters.rep_weight
@@ -186,28 +184,24 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
             ok &= ~in_vc(i, j, ok)
         return j, w, ok & (w > 0)
 
-    estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
-        else dr.zeros(mi.Spectrum, gp.m)
-    times["reconstruction"] = time.perf_counter() - t0
+    with timed(times, "reconstruction"):
+        estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
+            else dr.zeros(mi.Spectrum, gp.m)
     lobe_pairs = 0
     if cones is not None:
-        t0 = time.perf_counter()
-        lobe_pairs = cone_sums(A, cones, lobes.slice_ids, lobes.c_start, lobes.cand, estimate)
-        times["lobes"] = time.perf_counter() - t0
+        with timed(times, "lobes"):
+            lobe_pairs = cone_sums(A, cones, lobes.slice_ids, lobes.c_start, lobes.cand, estimate)
     if in_vc is not None:
-        t0 = time.perf_counter()
-
         def only_vc(i, j):
             hit = in_vc(i, j)
             return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
 
         all_g = np.nonzero(lobes.slice_ids < slices.count)[0]
-        lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand, estimate,
-                                stage="vpl_lobes", pred=only_vc, gids=all_g)
-        times["vpl_lobes"] = time.perf_counter() - t0
+        with timed(times, "vpl_lobes"):
+            lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand,
+                                    estimate, stage="vpl_lobes", pred=only_vc, gids=all_g)
     if K > 1 and c_max > 0:
-        t0 = time.perf_counter()
-        extra_representatives(A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
-                              exclude=in_vc)
-        times["glossy_samples"] = time.perf_counter() - t0
+        with timed(times, "glossy_samples"):
+            extra_representatives(A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
+                                  exclude=in_vc)
     return estimate, lobe_pairs
