@@ -19,7 +19,7 @@ from mitsuba.ad.integrators.common import ADIntegrator
 from lightslice_mi import check_variant
 from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.gather import sample_gather_points
-from lightslice_mi.core.importance import select_vpls
+from lightslice_mi.core.importance import PILOT_ROWS, select_vpls
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.region import camera_region
 from lightslice_mi.core.stats import RenderStats
@@ -48,6 +48,8 @@ BASE_PROPERTIES = (
          "points, re-weighted so the estimate stays unbiased (Georgiev & Slusallek 2010,\n"
          ":mod:`lightslice_mi.core.importance`). 1 keeps every generated VPL (plain instant radiosity).",
          1, 64),
+    Prop("vpl_pilot_rows", int, PILOT_ROWS, "Pilot gather points that measure each candidate's importance\n"
+         "(uniform among the valid gather points; each costs one shadow ray per candidate).", 1, 65536),
     Prop("vpl_seed", int, -1, "Seed of the VPLs (generation and selection) alone; -1 uses the render's\n"
          "seed. Fixing the render seed and varying this one shows the noise of the VPL set without the\n"
          "pixel sampling's.", -1, 2**31 - 1),
@@ -141,7 +143,7 @@ class ManyLightsIntegrator(ADIntegrator):
                 if self.vpl_candidates > 1:
                     progress.update("VPL importance", 0.0)
                     pool = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
-                    vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed)
+                    vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed, self.vpl_pilot_rows)
                     useful = selection.usefulness
                     stats.update(selection.summary())
                     record.add_kernel(pool.stats.by_stage)
