@@ -18,21 +18,21 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-#: Modules that neither the ``vpl`` reference nor Mitsuba's ``path`` runs: changing them keeps their
-#: cached images valid.
-NOT_IN_REFERENCE = {"clustering.py", "slicing.py", "lighttree.py", "pictures.py", "cli.py", "compare.py",
-                    "metrics.py", "imageio.py", "lobes.py",
-                    "lightslice.py", "mrcs.py", "lightcuts.py"}
+#: Sources that a ``vpl`` (or ``path``) render runs: scene loading, gather points, VPLs, the
+#: matrix-element kernel and the integrator base. Changing anything else keeps cached references valid.
+REFERENCE_SOURCES = ("lightslice_mi/*.py", "lightslice_mi/core/*.py", "lightslice_mi/backend/*.py",
+                     "integrators/base.py", "integrators/properties.py", "integrators/vpl.py")
+NOT_IN_REFERENCE = {"cli.py"}
 
 
 def reference_version() -> str:
-    """Hash of every source file a ``vpl`` (or ``path``) render runs: scene loading, gather points,
-    VPLs, the matrix-element kernel and the integrator base."""
+    """Hash of every source file a ``vpl`` (or ``path``) render runs (``REFERENCE_SOURCES``)."""
     h = hashlib.sha1()
-    for path in sorted((ROOT / "lightslice_mi").glob("*.py")) + sorted((ROOT / "integrators").glob("*.py")):
-        if path.name not in NOT_IN_REFERENCE:
-            h.update(path.name.encode())
-            h.update(path.read_bytes())
+    for pattern in REFERENCE_SOURCES:
+        for path in sorted(ROOT.glob(pattern)):
+            if path.name not in NOT_IN_REFERENCE:
+                h.update(str(path.relative_to(ROOT)).encode())
+                h.update(path.read_bytes())
     return h.hexdigest()[:12]
 
 

@@ -12,7 +12,6 @@ from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
-from lightslice_mi.lightslice.clustering import PerSliceClusters
 from lightslice_mi.lightslice.lobes import glossy_without_cone
 from lightslice_mi.lightslice.pipeline import (
     LightSliceResult,
@@ -23,6 +22,7 @@ from lightslice_mi.lightslice.pipeline import (
     slice_gather_points,
     split_lobes,
 )
+from lightslice_mi.lightslice.refinement import PerSliceClusters
 from lightslice_mi.lightslice.slicing import Slices
 
 
@@ -55,7 +55,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        the columns of R clustered with the cost of eqs. (1)-(2),
        d(p, q) = ||R_p|| ||R_q|| ||R̄_p - R̄_q||^2, by Hasan et al.'s multi-set sampling into
        ``initial_fraction`` x ``columns`` clusters C_k^R.
-    4. **Per-slice refinement** (:func:`~lightslice_mi.lightslice.clustering.refine_clusters`): per
+    4. **Per-slice refinement** (:func:`~lightslice_mi.lightslice.refinement.refine_clusters`): per
        slice the local matrix L_i (rows of S_i and of its ``neighbors`` nearest slices); the
        highest-cost cluster is split until the slice has ``columns`` clusters C_k^{L_i}, all slices in
        lock step. With enough rows the columns of L_i are clustered by their luminance (k+1

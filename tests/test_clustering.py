@@ -1,4 +1,5 @@
-"""Light clustering (lightslice_mi/lightslice/clustering.py): initial clustering, per-slice refinement and
+"""Light clustering (lightslice_mi/lightslice/{clustering,refinement,split_kernels,representatives}.py,
+lightslice_mi/mrcs/clustering.py): initial clustering, per-slice refinement and
 representatives, checked against numpy references and the estimator's invariants on synthetic
 transport matrices with local structure."""
 
@@ -12,7 +13,10 @@ import lightslice_mi  # noqa: F401  (selects libLLVM before drjit is used)
 from lightslice_mi.core.color import REFINEMENT_WEIGHTS
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.lightslice import clustering as CL
+from lightslice_mi.lightslice import refinement as RF
 from lightslice_mi.lightslice import slicing as SL
+from lightslice_mi.lightslice import split_kernels as SK
+from lightslice_mi.mrcs import clustering as MC
 
 mi.set_variant("llvm_ad_rgb")
 
@@ -180,7 +184,7 @@ def check_weights(scene, res, assignment, global_assign=None):
 
 def test_refine_invariants(scene):
     assign, c0 = CL.initial_clusters(scene.R, 30, seed=1)
-    res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=3, return_assignment=True)
+    res = RF.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=3, return_assignment=True)
     assert res.rep_col.numpy().shape == (scene.r * res.c_max * 3,)
     assert (res.num_clusters == 80).all() and res.c_max == 80
     asg = res.assignment
@@ -196,9 +200,9 @@ def test_refine_invariants(scene):
 
 def test_refine_deterministic_and_batch_independent(scene):
     assign, _ = CL.initial_clusters(scene.R, 25, seed=1)
-    a = CL.refine_clusters(scene.R, scene.nb, assign, 60, seed=9, num_reps=2)
-    b = CL.refine_clusters(scene.R, scene.nb, assign, 60, seed=9, num_reps=2, batch_slices=7)
-    c = CL.refine_clusters(scene.R, scene.nb, assign, 60, seed=10, num_reps=2)
+    a = RF.refine_clusters(scene.R, scene.nb, assign, 60, seed=9, num_reps=2)
+    b = RF.refine_clusters(scene.R, scene.nb, assign, 60, seed=9, num_reps=2, batch_slices=7)
+    c = RF.refine_clusters(scene.R, scene.nb, assign, 60, seed=10, num_reps=2)
     np.testing.assert_array_equal(a.rep_col.numpy(), b.rep_col.numpy())
     np.testing.assert_array_equal(a.rep_weight.numpy(), b.rep_weight.numpy())
     assert b.stats["batches"] > 1
@@ -213,7 +217,7 @@ def test_refine_to_singletons_is_exact():
     R = mi.TensorXf(Rn)
     nb = SL.neighbors(rng.random((r, 6)), 2)
     assign, _ = CL.initial_clusters(R, 5, seed=0)
-    res = CL.refine_clusters(R, nb, assign, n + 10, seed=1, num_reps=2, min_local_share=0, cut_sample=0)
+    res = RF.refine_clusters(R, nb, assign, n + 10, seed=1, num_reps=2, min_local_share=0, cut_sample=0)
     assert (res.num_clusters == n).all() and res.c_max == n
     col = res.rep_col.numpy().reshape(r, n, 2)
     w = res.rep_weight.numpy().reshape(r, n, 2)
@@ -229,7 +233,7 @@ def test_refine_to_singletons_is_exact():
 
 def test_budget_below_initial_keeps_global_clusters(scene):
     assign, c0 = CL.initial_clusters(scene.R, 30, seed=1)
-    res = CL.refine_clusters(scene.R, scene.nb, assign, 5, seed=1, return_assignment=True)
+    res = RF.refine_clusters(scene.R, scene.nb, assign, 5, seed=1, return_assignment=True)
     assert res.stats["steps"] == 0
     g = assign.numpy()
     for i in range(scene.r):
@@ -248,7 +252,7 @@ def test_unbiased_reconstruction(exact):
         # RGB clustering: unbiasedness does not depend on the partition, and this synthetic matrix
         # (a random hue per VPL) makes luminance clusters mix hues, whose heavier-tailed per-slice
         # estimates need many more than 32 samples for a z-test (the draw itself is checked below)
-        est = sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s, luminance=False,
+        est = sc.reconstruct(RF.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s, luminance=False,
                                                 **opts))
         tot.append(est.sum())
         per_slice.append(np.bincount(sc.sid, weights=est.sum(1), minlength=sc.r))
@@ -266,9 +270,9 @@ def test_local_share_weights_are_inverse_mixture_probabilities(scene):
     # q = (1 - a) ||R_j|| / sum ||R|| + a ||L_j^i|| / sum ||L^i||; the weight is its inverse
     a = 0.5
     assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
-    res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=2, return_assignment=True,
+    res = RF.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=2, return_assignment=True,
                              local_share=a)
-    plain = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=2, return_assignment=True)
+    plain = RF.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, num_reps=2, return_assignment=True)
     np.testing.assert_array_equal(res.assignment, plain.assignment)  # only the draw changes
     s, c = res.num_reps, res.c_max
     col = res.rep_col.numpy().reshape(-1, c, s)
@@ -296,7 +300,7 @@ def test_representative_draw_frequencies(local_share):
     sc = Scene(m=600, n=500, seed=3, max_slice=40, rooms=3, cross=0.02)
     assign, _ = CL.initial_clusters(sc.R, 12, seed=1)
     S = 4000
-    res = CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100, num_reps=S, return_assignment=True,
+    res = RF.refine_clusters(sc.R, sc.nb, assign, 40, seed=100, num_reps=S, return_assignment=True,
                              local_share=local_share)
     col = res.rep_col.numpy().reshape(-1, res.c_max, S)
     devs = []
@@ -319,7 +323,7 @@ def test_local_share_reconstruction_is_unbiased():
     sc = Scene(m=600, n=500, seed=3, max_slice=40, rooms=3, cross=0.02)
     assign, _ = CL.initial_clusters(sc.R, 12, seed=1)
     K = 32
-    tot = np.array([sc.reconstruct(CL.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s,
+    tot = np.array([sc.reconstruct(RF.refine_clusters(sc.R, sc.nb, assign, 40, seed=100 + s,
                                                       local_share=0.7)).sum() for s in range(K)])
     exact_tot = sc.exact.sum()
     assert abs(tot.mean() - exact_tot) < 4 * tot.std(ddof=1) / np.sqrt(K) + 1e-6 * exact_tot
@@ -329,12 +333,12 @@ def test_refinement_beats_global_clusters_at_equal_count(scene):
     assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
     # MRCS-style global clusters with the same count: sampling then global top-down splitting
     g0, _ = CL.initial_clusters(scene.R, 70, seed=1)
-    g_assign, g_count = CL.split_clusters_global(scene.R, g0, 100, seed=1)
+    g_assign, g_count = MC.split_clusters_global(scene.R, g0, 100, seed=1)
     ref, glob = [], []
     for s in range(6):
-        res = CL.refine_clusters(scene.R, scene.nb, assign, 100, seed=s)
+        res = RF.refine_clusters(scene.R, scene.nb, assign, 100, seed=s)
         ref.append(scene.relerr(scene.reconstruct(res)))
-        gres = CL.select_representatives_global(scene.R, g_assign, 1, seed=s)
+        gres = MC.select_representatives_global(scene.R, g_assign, 1, seed=s)
         assert gres.num_clusters[0] == 100
         glob.append(scene.relerr(scene.reconstruct(gres, per_slice=False)))
     assert np.mean(ref) < 0.85 * np.mean(glob)
@@ -345,7 +349,7 @@ def test_split_clusters_global(scene, proj_dim):
     # proj_dim=None: cost on all 3r coordinates (the kernels' large-dimension code path)
     X = scene.Rn.astype(np.float64).transpose(1, 0, 2).reshape(scene.n, -1)
     a0, c0 = CL.initial_clusters(scene.R, 20, seed=2)
-    a1, c1 = CL.split_clusters_global(scene.R, a0, 60, seed=3, proj_dim=proj_dim)
+    a1, c1 = MC.split_clusters_global(scene.R, a0, 60, seed=3, proj_dim=proj_dim)
     a0n, a1n = a0.numpy(), a1.numpy()
     assert c1 == 60 + (c0 - len(np.unique(a0n[scene.gnorm > 0])))  # + the zero-norm cluster if any
     assert sorted(np.unique(a1n)) == list(range(c1))
@@ -359,16 +363,16 @@ def test_refine_with_many_neighbours(scene):
     # 20 neighbours: 63 coordinates per local column, the kernels' large-dimension code path
     nb = SL.neighbors(scene.sl.centers, 20)
     assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
-    res = CL.refine_clusters(scene.R, nb, assign, 70, seed=4, num_reps=2, return_assignment=True)
+    res = RF.refine_clusters(scene.R, nb, assign, 70, seed=4, num_reps=2, return_assignment=True)
     assert (res.num_clusters == 70).all()
     check_weights(scene, res, res.assignment)
-    fast = CL.refine_clusters(scene.R, scene.nb, assign, 70, seed=4)
+    fast = RF.refine_clusters(scene.R, scene.nb, assign, 70, seed=4)
     assert scene.relerr(scene.reconstruct(res)) < 3 * scene.relerr(scene.reconstruct(fast)) + 0.05
 
 
 def test_select_representatives_global_weights(scene):
     a0, c0 = CL.initial_clusters(scene.R, 25, seed=2)
-    res = CL.select_representatives_global(scene.R, a0, 4, seed=1)
+    res = MC.select_representatives_global(scene.R, a0, 4, seed=1)
     assert res.rep_col.numpy().shape == (res.c_max * 4,)
     check_weights(scene, res, a0.numpy()[None, :])
 
@@ -377,19 +381,19 @@ def test_min_local_share_and_cut_sample_keep_invariants(scene):
     # RGB clustering: the approximations are measured against the exact algorithm on the same
     # coordinates (this matrix's random hue per VPL is a worst case for luminance clustering)
     assign, _ = CL.initial_clusters(scene.R, 30, seed=1)
-    exact = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=0, cut_sample=0,
+    exact = RF.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=0, cut_sample=0,
                                luminance=False)
-    res = CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=1e-2, cut_sample=16,
+    res = RF.refine_clusters(scene.R, scene.nb, assign, 80, seed=4, min_local_share=1e-2, cut_sample=16,
                              return_assignment=True, luminance=False)
     assert res.stats["splittable_entries"] < exact.stats["splittable_entries"]
     # few columns stay splittable per slice here, so some slices run out of cost before the budget
     assert (res.num_clusters <= 80).all() and np.mean(res.num_clusters == 80) > 0.8
     check_weights(scene, res, res.assignment)
-    e_exact = np.mean([scene.relerr(scene.reconstruct(CL.refine_clusters(
+    e_exact = np.mean([scene.relerr(scene.reconstruct(RF.refine_clusters(
         scene.R, scene.nb, assign, 80, seed=s, min_local_share=0, cut_sample=0, luminance=False)))
         for s in range(4)])
     e_fast = np.mean([scene.relerr(scene.reconstruct(
-        CL.refine_clusters(scene.R, scene.nb, assign, 80, seed=s, min_local_share=1e-2, cut_sample=16,
+        RF.refine_clusters(scene.R, scene.nb, assign, 80, seed=s, min_local_share=1e-2, cut_sample=16,
                            luminance=False)))
         for s in range(4)])
     assert e_fast < 1.5 * e_exact
@@ -398,17 +402,17 @@ def test_min_local_share_and_cut_sample_keep_invariants(scene):
 def test_refine_errors(scene):
     assign, _ = CL.initial_clusters(scene.R, 10, seed=1)
     with pytest.raises(LightsliceError):
-        CL.refine_clusters(scene.R, scene.nb[:-1], assign, 20, seed=1)
+        RF.refine_clusters(scene.R, scene.nb[:-1], assign, 20, seed=1)
     with pytest.raises(LightsliceError):
-        CL.refine_clusters(scene.R, scene.nb, assign, 0, seed=1)
+        RF.refine_clusters(scene.R, scene.nb, assign, 0, seed=1)
     with pytest.raises(LightsliceError):
-        CL.refine_clusters(scene.R, scene.nb, mi.UInt32(np.zeros(5, np.uint32)), 20, seed=1)
+        RF.refine_clusters(scene.R, scene.nb, mi.UInt32(np.zeros(5, np.uint32)), 20, seed=1)
     with pytest.raises(LightsliceError):
-        CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, num_reps=0)
+        RF.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, num_reps=0)
     with pytest.raises(LightsliceError):
-        CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, min_local_share=1.5)
+        RF.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, min_local_share=1.5)
     with pytest.raises(LightsliceError, match="local_share"):
-        CL.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, local_share=1.0)
+        RF.refine_clusters(scene.R, scene.nb, assign, 20, seed=1, local_share=1.0)
 
 
 def test_degenerate_inputs():
@@ -416,17 +420,17 @@ def test_degenerate_inputs():
     R0 = mi.TensorXf(np.zeros((4, 20, 3), np.float32))
     a, c = CL.initial_clusters(R0, 5, seed=1)
     nb = np.array([[1], [0], [3], [2]])
-    res = CL.refine_clusters(R0, nb, a, 10, seed=1)
+    res = RF.refine_clusters(R0, nb, a, 10, seed=1)
     assert c == 1 and (res.num_clusters == 0).all() and res.rep_weight.numpy().sum() == 0
     # a single column, a single slice
     Rn = np.zeros((3, 1, 3), np.float32)
     Rn[0, 0] = 1
     a, c = CL.initial_clusters(mi.TensorXf(Rn), 5, seed=1)
-    res = CL.refine_clusters(mi.TensorXf(Rn), np.array([[1], [2], [0]]), a, 4, seed=1)
+    res = RF.refine_clusters(mi.TensorXf(Rn), np.array([[1], [2], [0]]), a, 4, seed=1)
     np.testing.assert_array_equal(res.rep_weight.numpy(), 1.0)
     R1 = mi.TensorXf(np.random.default_rng(0).random((1, 30, 3)).astype(np.float32))
     a, c = CL.initial_clusters(R1, 5, seed=1)
-    res = CL.refine_clusters(R1, np.zeros((1, 0), np.int64), a, 12, seed=1, num_reps=3)
+    res = RF.refine_clusters(R1, np.zeros((1, 0), np.int64), a, 12, seed=1, num_reps=3)
     assert res.num_clusters[0] == 12
 
 
@@ -441,7 +445,7 @@ def test_best_cuts_match_a_brute_force_search():
     w = np.sqrt((L.astype(np.float64) ** 2).sum(1)).astype(np.float32)
     F = np.zeros((E, 2 * ((dim + 2) // 2)), np.float32)
     F[:, :dim], F[:, dim] = L, w
-    cP = CL._Packed(dim, E)
+    cP = SK.Packed(dim, E)
     u = F.view(np.uint32).astype(np.uint64)
     cP.words = [mi.UInt64(u[:, 2 * m] | (u[:, 2 * m + 1] << np.uint64(32))) for m in range(cP.npk)]
     seg = np.repeat(np.arange(len(ns)), ns)
@@ -449,7 +453,7 @@ def test_best_cuts_match_a_brute_force_search():
     key = seg * nbins + bins
     order = np.argsort(key, kind="stable")
     start = np.concatenate([[0], np.cumsum(ns)[:-1]])
-    bcut, ok = CL._best_cuts(cP, dim, nbins, mi.UInt32(order.astype(np.uint32)),
+    bcut, ok = SK.best_cuts(cP, dim, nbins, mi.UInt32(order.astype(np.uint32)),
                              mi.UInt32(key[order].astype(np.uint32)), start, ns)
     for a in range(len(ns)):
         sel = seg == a
@@ -476,7 +480,7 @@ def test_all_zero_cluster_never_gets_a_representative():
     Rn[:, nzcol] = rng.random((r, k, 3)).astype(np.float32) * (10.0 ** rng.uniform(-8, 3, k))[None, :, None]
     R = mi.TensorXf(Rn)
     assign, count = CL.initial_clusters(R, 300, seed=4)
-    res = CL.select_representatives_global(R, assign, 2, seed=3)
+    res = MC.select_representatives_global(R, assign, 2, seed=3)
     gnorm = np.sqrt((Rn.astype(np.float64) ** 2).sum((0, 2)))
     a = assign.numpy()
     Wc = np.bincount(a, weights=gnorm, minlength=count)

@@ -21,7 +21,7 @@ import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
-from lightslice_mi.lightslice.clustering import PerSliceClusters, initial_clusters, refine_clusters
+from lightslice_mi.lightslice.clustering import initial_clusters
 from lightslice_mi.lightslice.lobes import (
     LobeCones,
     cone_candidates,
@@ -34,6 +34,7 @@ from lightslice_mi.lightslice.lobes import (
     vpl_cone_candidates,
     vpl_lobe_cones,
 )
+from lightslice_mi.lightslice.refinement import PerSliceClusters, refine_clusters
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
     Slices,

@@ -1,0 +1,194 @@
+"""Stage 4a, Per-Slice Cluster Refinement: what every batch shares, and how slices are batched.
+
+L_i is the local matrix of slice S_i: rows {i} U neighbours(i) of R, so a column L_p^i has 3(k+1)
+entries (k+1 in luminance mode). :func:`prepare_global` sorts the columns by global cluster C_k^R
+(the refinement's starting partition) and keeps per-row squared norms, so that ||L_p^i|| of any slice
+is a sum of k+1 of them (:func:`local_norms`).
+
+Columns with L_p^i = 0 carry no cost in slice i and cannot be split off usefully; ``min_local_share``
+optionally treats the locally faintest columns (holding that share of sum ||L_p^i||) the same way
+(:func:`splittable`). :func:`plan_batches` groups consecutive slices whose refinement state fits a
+memory budget (``DEFAULT_BATCH_BYTES``), from their splittable column counts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from lightslice_mi.errors import LightsliceError
+from lightslice_mi.lightslice.arrays import check_reduced, for_rows, luminance_at, to_np, u32
+from lightslice_mi.lightslice.clustering import column_norms
+
+#: Default of ``refine_clusters(min_local_share=...)``.
+DEFAULT_MIN_LOCAL_SHARE = 1e-3
+#: Default memory budget (bytes) for the per-batch refinement state.
+DEFAULT_BATCH_BYTES = 2_000_000_000
+#: Per-slice refinement clusters the luminance of L_i's columns (k+1 coordinates) instead of RGB (3(k+1))
+#: when L_i has at least LUMINANCE_MIN_ROWS rows (with one row every luminance column is the same
+#: direction, and nothing could be split).
+DEFAULT_LUMINANCE = True
+LUMINANCE_MIN_ROWS = 4
+
+
+@dataclass
+class GlobalColumns:
+    """Quantities of R and of the global clustering shared by all batches."""
+
+    R: mi.TensorXf
+    r: int
+    n: int
+    gnorm: mi.Float       # ||R_p||, column order
+    order: mi.UInt32      # columns sorted by global cluster (stable): position q -> column p
+    g_start: np.ndarray   # (cG+1,) range of every global cluster in q order
+    cG: int
+    gq: mi.UInt32         # global cluster of position q
+    gnorm_q: mi.Float     # ||R_p|| in q order
+    n_pos: int            # columns with ||R_p|| > 0
+    rep_init: int         # global clusters with a nonzero weight
+    gnorm_sum: float      # sum_p ||R_p|| (float64)
+    n2q: mi.Float | None = None  # (r*n,) ||R_{j,p}||^2 per row j, columns in q order
+    ch: int = 3           # coordinates per row of a local column: 3 (RGB) or 1 (luminance)
+
+
+def prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False) -> GlobalColumns:
+    r, n = check_reduced(R)
+    assign = mi.UInt32(assign)
+    if dr.width(assign) != n:
+        raise LightsliceError(f"clustering: assign has {dr.width(assign)} entries, R has n = {n} columns")
+    a_np = to_np(assign)
+    cG = int(a_np.max()) + 1
+    counts = np.bincount(a_np, minlength=cG)
+    if (counts == 0).any():
+        raise LightsliceError(
+            "clustering: assign must use contiguous cluster ids 0..count-1 (some are empty)")
+    gnorm = column_norms(R)
+    order = dr.argsort(assign)  # stable: within a cluster, columns stay in index order
+    g_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    gq = dr.gather(mi.UInt32, assign, order)
+    gnorm_q = dr.gather(mi.Float, gnorm, order)
+    dr.eval(order, gq, gnorm_q)
+    gn = to_np(gnorm)
+    gw = np.bincount(a_np, weights=gn.astype(np.float64), minlength=cG)
+    # per-row squared norms of every column, in q order: ||L_p^i||^2 is a sum of k+1 of them
+    lane = dr.arange(mi.UInt32, r * n)
+    j = lane // n
+    base = (j * n + dr.gather(mi.UInt32, order, lane - j * n)) * 3
+    n2q = mi.Float(0.0)
+    if luminance:
+        n2q = dr.square(luminance_at(R.array, base))
+    else:
+        for ch in range(3):
+            v = dr.gather(mi.Float, R.array, base + ch)
+            n2q = dr.fma(v, v, n2q)
+    dr.eval(n2q)
+    return GlobalColumns(R, r, n, gnorm, order, g_start, cG, gq, gnorm_q, int((gn > 0).sum()),
+                         int((gw > 0).sum()), float(gw.sum()), n2q, 1 if luminance else 3)
+
+
+def local_norms(gl: GlobalColumns, rows_b: np.ndarray) -> mi.Float:
+    """||L_p^i|| for every (slice i of the batch, position q): the square root of the sum of the
+    per-row squared norms of its k+1 rows (float64 accumulation, stored as float32)."""
+    B, nr = rows_b.shape
+    n = gl.n
+    rows_dr = u32(rows_b.reshape(-1))
+    lane = dr.arange(mi.UInt32, B * n)
+    i_l = lane // n
+    q_l = lane - i_l * n
+
+    def body(k, acc):
+        row = dr.gather(mi.UInt32, rows_dr, i_l * nr + k)
+        return (acc + mi.Float64(dr.gather(mi.Float, gl.n2q, row * n + q_l)),)
+
+    (n2,) = for_rows(nr, (dr.zeros(mi.Float64, B * n),), body)
+    w = mi.Float(dr.sqrt(n2))
+    dr.eval(w)
+    return w
+
+
+def splittable(w_iq: mi.Float, B: int, n: int, min_share: float) -> mi.Bool:
+    """Columns that enter the split machinery: ||L_p^i|| > 0 and, if ``min_share`` > 0, not among the
+    smallest columns of the slice that together hold at most ``min_share`` of sum_p ||L_p^i||.
+
+    The threshold is a power of two found from a per-slice histogram of float exponents with an
+    upper-bound mass per bin, so the excluded columns hold <= ``min_share`` of the slice's local
+    norm. Integer counts only: deterministic.
+    """
+    flag = w_iq > 0
+    if min_share <= 0:
+        dr.eval(flag)
+        return flag
+    i_l = dr.arange(mi.UInt32, B * n) // n
+    ex = dr.reinterpret_array(mi.UInt32, w_iq) >> 23  # biased exponent: w < 2^(ex - 126)
+    hist = dr.zeros(mi.UInt32, B * 256)
+    # integer atomics: order-independent; "Direct" measured fastest for this histogram
+    dr.scatter_reduce(dr.ReduceOp.Add, hist, mi.UInt32(1), i_l * 256 + ex, flag, mode=dr.ReduceMode.Direct)
+    tot = to_np(dr.block_sum(mi.Float64(w_iq), n, mode="evaluated")).astype(np.float64)  # no float atomics
+    upper = to_np(hist).astype(np.float64).reshape(B, 256) * np.exp2(np.arange(256) - 126.0)[None, :]
+    e_cut = (np.cumsum(upper, axis=1) <= min_share * tot[:, None]).sum(1)  # exclude exponents < e_cut
+    flag = flag & (ex >= dr.gather(mi.UInt32, u32(e_cut), i_l))
+    dr.eval(flag)
+    return flag
+
+
+def plan_batches(gl: GlobalColumns, rows: np.ndarray, min_share: float, budget_bytes: int):
+    """Greedy batches of consecutive slices whose refinement state fits ``budget_bytes``.
+
+    A pre-pass computes the local norms ||L_p^i|| and the splittable columns E_i of every slice; a
+    slice then costs ~32 bytes per column (full state, local norms and set-up temporaries) plus
+    (8 ceil((dim+2)/2) + 12) bytes per splittable column (the compact state). The pre-pass keeps
+    its norms and flags (5 bytes per entry of R's r x n, a fraction of R itself) so that no batch
+    computes them again: returns ``(batches, pre)`` with ``pre(a, b)`` -> (norms, flags) of slices
+    a..b-1.
+    """
+    nsl, nr = rows.shape
+    n = gl.n
+    npk = (gl.ch * nr + 2) // 2
+    chunk = int(max(1, min(nsl, 400_000_000 // (12 * n))))
+    E = np.zeros(nsl, np.int64)
+    keep = nsl * n < 2**32
+    w_all = dr.empty(mi.Float, nsl * n) if keep and chunk < nsl else None
+    f_all = dr.empty(mi.Bool, nsl * n) if w_all is not None else None
+    w = flag = None
+    for a in range(0, nsl, chunk):
+        b = min(nsl, a + chunk)
+        w = local_norms(gl, rows[a:b])
+        flag = splittable(w, b - a, n, min_share)
+        E[a:b] = to_np(dr.block_sum(mi.UInt32(flag), n)).astype(np.int64)
+        if w_all is not None:
+            dst = dr.arange(mi.UInt32, (b - a) * n) + a * n
+            dr.scatter(w_all, w, dst)
+            dr.scatter(f_all, flag, dst)
+            dr.eval(w_all, f_all)
+    if keep and w_all is None:  # one chunk: it holds every slice
+        w_all, f_all = w, flag
+    cost = 32 * n + E * (8 * npk + 12)
+    out, a = [], 0
+    while a < nsl:
+        b, acc = a, 0
+        while b < nsl and (b == a or acc + cost[b] <= budget_bytes):
+            acc += cost[b]
+            b += 1
+        out.append((a, b))
+        a = b
+
+    def pre(a: int, b: int):
+        if w_all is None:
+            return None
+        if a == 0 and b == nsl:
+            return w_all, f_all
+        src = dr.arange(mi.UInt32, (b - a) * n) + a * n
+        wb, fb = dr.gather(mi.Float, w_all, src), dr.gather(mi.Bool, f_all, src)
+        dr.eval(wb, fb)
+        return wb, fb
+
+    return out, pre
+
+
+def use_luminance(luminance: bool | None, local_rows: int) -> bool:
+    if luminance is None:
+        return DEFAULT_LUMINANCE and local_rows >= LUMINANCE_MIN_ROWS
+    return bool(luminance)

@@ -1,0 +1,120 @@
+"""Stage 5, Per-Slice Reconstruction: the representatives of every cluster and their slot layout.
+
+Each cluster C_k of slice S_i gets s representatives j drawn with probability proportional to ||R_j||
+over all its members, with weight (sum_{p in C_k} ||R_p||) / ||R_j||, the inverse of the draw
+probability times the cluster's norm: the estimate of a gather point x in S_i is
+
+    sum_k sum_t  w[slot(i, k, t)] A(x, col[slot(i, k, t)]) / s,   slot(i, k, t) = (i c_max + k) s + t,
+
+unbiased for any partition. Random numbers are keyed by (seed, slice, cluster, sample).
+"""
+
+from __future__ import annotations
+
+import time
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from lightslice_mi.errors import LightsliceError
+from lightslice_mi.lightslice.arrays import to_np, u32, uniform64
+
+
+def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, out_w: mi.Float) -> np.ndarray:
+    """Draw ``num_reps`` representatives per cluster over all its members, with probability
+    proportional to the global norm ||R_j|| (the paper), or, with ``local_share`` = a > 0, to the
+    mixture (1 - a) ||R_j|| / sum_p ||R_p|| + a ||L_j^i|| / sum_p ||L_p^i|| of the global and the
+    slice's local norm (the local norm follows the slice's own rows, e.g. a glossy highlight seen
+    only there; the global part keeps every column with ||R_j|| > 0 drawable).
+
+    Writes slot (slice*c_max + k)*s + t of ``out_col``/``out_w``; returns the clusters with a
+    representative per slice.
+
+    The norms are drawn from as integers, q_j = ceil(||R_j|| 2^61 / sum_p ||R_p||) (0 stays 0), whose
+    prefix sums are exact: a float scan is not associative across its parallel blocks, so an
+    all-zero cluster could get a weight of a few ulps (and a representative) and the cdf could
+    step backwards. The weight sum_C q / q_j is exactly the inverse of the draw probability.
+    """
+    t2 = time.perf_counter()
+    gl, B, n = batch.gl, batch.B, batch.n
+    batch.finalize_state()
+    # sum_j q_j <= 2^61 + n per slice: no uint64 overflow, and 2^61 / sum ||R|| units keep even a
+    # column holding 1e-12 of the total norm within 1e-6 of its exact share
+    a_loc = batch.local_share
+    scale = (1.0 - a_loc) * (2.0**61) / gl.gnorm_sum if gl.gnorm_sum > 0 else 0.0
+    qn = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, gl.gnorm_q, batch.state_q)) * scale))
+    if a_loc > 0:
+        # sum_j q_j <= 2^61 + 2n: the two parts hold (1 - a) and a of 2^61
+        lsum = to_np(dr.block_sum(mi.Float64(batch.w_iq), n, mode="evaluated")).astype(np.float64)
+        lscale = np.where(lsum > 0, a_loc * (2.0**61) / np.where(lsum > 0, lsum, 1.0), 0.0)
+        i_l = dr.arange(mi.UInt32, B * n) // n
+        wl = mi.Float64(dr.gather(mi.Float, batch.w_iq, i_l * n + batch.state_q))
+        qn += mi.UInt64(dr.ceil(wl * dr.gather(mi.Float64, mi.Float64(lscale), i_l)))
+        batch.w_iq = None
+    Pin = dr.block_prefix_sum(qn, n, exclusive=False)
+    dr.eval(Pin)
+    ncl_max = int(batch.ncl.max())
+    exists = np.arange(ncl_max)[None, :] < batch.ncl[:, None]
+    st = np.where(exists, batch.fstart[:, :ncl_max], 0)
+    ln = np.where(exists, batch.len[:, :ncl_max], 0)
+    base_pos = np.arange(B)[:, None] * n + st
+    end_pos = base_pos + np.maximum(ln, 1) - 1
+    P_end = to_np(dr.gather(mi.UInt64, Pin, u32(end_pos.reshape(-1)))).astype(np.uint64)
+    P_end = P_end.reshape(B, ncl_max)
+    P_beg = to_np(dr.gather(mi.UInt64, Pin, u32(np.maximum(base_pos - 1, 0).reshape(-1))))
+    P_beg = P_beg.astype(np.uint64)
+    P_beg = np.where(st > 0, P_beg.reshape(B, ncl_max), np.uint64(0))
+    # sum_{p in C} q_p
+    Wc = np.where(exists & (ln > 0), P_end - P_beg, np.uint64(0)).astype(np.uint64)
+    has_rep = Wc > 0
+    num_cl = has_rep.sum(1)
+    if (num_cl > c_max).any():
+        raise LightsliceError(
+            f"refine_clusters: internal error, {num_cl.max()} clusters > c_max = {c_max}")
+    slot_of = np.cumsum(has_rep, axis=1) - 1
+    bi, ki = np.nonzero(has_rep)
+    L = len(bi) * num_reps
+    if L > 0:
+        lane = dr.arange(mi.UInt32, L)
+        cidx = lane // num_reps
+        t = lane - cidx * num_reps
+        gslice = batch.slices_b[bi]
+        key_np = (gslice.astype(np.uint64) << np.uint64(40)) | (ki.astype(np.uint64) << np.uint64(16))
+        uu = uniform64(dr.gather(mi.UInt64, mi.UInt64(key_np), cidx) | mi.UInt64(t), batch.seed)
+        beg = dr.gather(mi.UInt64, mi.UInt64(P_beg[bi, ki]), cidx)
+        wcl = dr.gather(mi.UInt64, mi.UInt64(Wc[bi, ki]), cidx)
+        start_l = dr.gather(mi.UInt32, u32(base_pos[bi, ki]), cidx)
+        len_l = dr.gather(mi.UInt32, u32(ln[bi, ki]), cidx)
+        off = dr.minimum(mi.UInt64(dr.floor(uu * mi.Float64(wcl))), wcl - 1)
+        target = beg + off
+        kf = dr.binary_search(
+            0, n, lambda k: (k < len_l) & (dr.gather(mi.UInt64, Pin, start_l + k, k < len_l) <= target))
+        kf = dr.minimum(kf, len_l - 1)
+        j = start_l + kf
+        prev = dr.select(kf > 0, dr.gather(mi.UInt64, Pin, j - 1, kf > 0), beg)
+        width = dr.gather(mi.UInt64, Pin, j) - prev
+        # weight = sum_C q / q_j: exactly the inverse of the probability with which j was drawn,
+        # so the estimator is unbiased (q_j ~ ||R_j||, sum_C q ~ sum_{p in C} ||R_p||)
+        wgt = dr.select(width > 0, mi.Float64(wcl) / mi.Float64(width), 0.0)
+        col = dr.gather(mi.UInt32, gl.order, dr.gather(mi.UInt32, batch.state_q, j))
+        out_slot = (dr.gather(mi.UInt32, u32(gslice * c_max + slot_of[bi, ki]), cidx) * num_reps + t)
+        dr.scatter(out_col, col, out_slot)
+        dr.scatter(out_w, mi.Float(wgt), out_slot)
+        dr.eval(out_col, out_w)
+    batch.stats["t_reps"] += time.perf_counter() - t2
+    return num_cl
+
+
+
+def shrink_slots(col: mi.UInt32, wgt: mi.Float, r: int, c_alloc: int, c_max: int, s: int):
+    """Re-stride the slot arrays from ``c_alloc`` to the ``c_max`` actually used."""
+    if c_max == c_alloc:
+        return col, wgt
+    lane = dr.arange(mi.UInt32, r * c_max * s)
+    i = lane // (c_max * s)
+    rest = lane - i * (c_max * s)
+    src = i * (c_alloc * s) + rest
+    col, wgt = dr.gather(mi.UInt32, col, src), dr.gather(mi.Float, wgt, src)
+    dr.eval(col, wgt)
+    return col, wgt
