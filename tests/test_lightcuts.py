@@ -265,11 +265,10 @@ def test_build_speed_and_size():
 
 def test_bounds_are_conservative_for_diffuse_cornell_box(cbox):
     """node bound >= exact unshadowed cluster sum, for every node and a few gather points."""
-    from lightslice_mi.lightcuts.bounds import Receivers, node_bound
-
     from lightslice_mi.core.gather import sample_gather_points
     from lightslice_mi.core.kernel import TransportMatrix
     from lightslice_mi.core.vpl import generate_vpls
+    from lightslice_mi.lightcuts.bounds import Receivers, node_bound
 
     scene, _ = cbox
     integ = lightcuts(num_vpls=1000, max_depth=3)

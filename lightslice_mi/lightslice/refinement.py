@@ -579,7 +579,8 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
     Then each cluster gets ``num_reps`` representatives j drawn with probability proportional to the
     global norm ||R_j|| among all its columns, each with weight (sum_{p in C} ||R_p||) / ||R_j||
     (with ``local_share`` > 0: proportional to a mixture of the global and the local norm ||L_j^i||,
-    weight the inverse of that probability; see :meth:`Batch.representatives`).
+    weight the inverse of that probability; see
+    :func:`~lightslice_mi.lightslice.representatives.draw_representatives`).
     Clusters whose columns all have ||R_j|| = 0 get none. A budget below the number of initial
     clusters leaves the initial clusters unchanged (clusters are never merged).
 
