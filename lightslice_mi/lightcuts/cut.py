@@ -170,49 +170,8 @@ def refine_cuts(A: TransportMatrix, T: DrLightTree, i: mi.UInt32, error: float, 
         xn = dr.select(push_s, cs, hn.read(last))
         xv = dr.select(push_s, v_s, hv.read(last))
         nheap = dr.select(push_s, nheap, last)
-
-        def down_cond(pos, going, hb, hn, hv):
-            return going
-
-        def down_body(pos, going, hb, hn, hv):
-            c = 2 * pos + 1
-            has_c = c < nheap
-            has_c2 = (c + 1) < nheap
-            bc = hb.read(c, has_c)
-            bc2 = hb.read(c + 1, has_c2)
-            pick2 = has_c2 & (bc2 > bc)
-            cm = dr.select(pick2, c + 1, c)
-            bm = dr.select(pick2, bc2, bc)
-            move = has_c & (bm > xb)
-            hb.write(bm, pos, move)
-            hn.write(hn.read(cm, move), pos, move)
-            hv.write(hv.read(cm, move), pos, move)
-            return dr.select(move, cm, pos), move, hb, hn, hv
-
-        pos, _, hb, hn, hv = dr.while_loop((dr.zeros(mi.UInt32, lanes), nheap > 0, hb, hn, hv),
-                                           down_cond, down_body)
-        has_any = nheap > 0
-        hb.write(xb, pos, has_any)
-        hn.write(xn, pos, has_any)
-        hv.write(xv, pos, has_any)
-
-        # Push the other child (sift up).
-        def up_cond(pos, going, hb, hn, hv):
-            return going & (pos > 0)
-
-        def up_body(pos, going, hb, hn, hv):
-            parent = (pos - 1) // 2
-            bp = hb.read(parent)
-            move = bp < b_o
-            hb.write(bp, pos, move)
-            hn.write(hn.read(parent, move), pos, move)
-            hv.write(hv.read(parent, move), pos, move)
-            return dr.select(move, parent, pos), move, hb, hn, hv
-
-        pos, _, hb, hn, hv = dr.while_loop((mi.UInt32(nheap), push_o, hb, hn, hv), up_cond, up_body)
-        hb.write(b_o, pos, push_o)
-        hn.write(co, pos, push_o)
-        hv.write(v_o, pos, push_o)
+        hb, hn, hv = _replace_top(hb, hn, hv, nheap, (xb, xn, xv), lanes)
+        hb, hn, hv = _push(hb, hn, hv, nheap, (b_o, co, v_o), push_o)
         nheap = dr.select(push_o, nheap + 1, nheap)
         return nheap, ncut, final, hsum, rays, hb, hn, hv
 
@@ -229,3 +188,57 @@ def refine_cuts(A: TransportMatrix, T: DrLightTree, i: mi.UInt32, error: float, 
     _, acc, _ = dr.while_loop((dr.zeros(mi.UInt32, lanes), dr.zeros(mi.Spectrum, lanes), hv),
                               sum_cond, sum_body)
     return final + acc, ncut, rays
+
+
+def _replace_top(hb, hn, hv, nheap: mi.UInt32, entry: tuple, lanes: int):
+    """Max-heap of ``nheap`` (bound, node, value) entries: put ``entry`` at the root and sift it down."""
+    xb, xn, xv = entry
+
+    def down_cond(pos, going, hb, hn, hv):
+        return going
+
+    def down_body(pos, going, hb, hn, hv):
+        c = 2 * pos + 1
+        has_c = c < nheap
+        has_c2 = (c + 1) < nheap
+        bc = hb.read(c, has_c)
+        bc2 = hb.read(c + 1, has_c2)
+        pick2 = has_c2 & (bc2 > bc)
+        cm = dr.select(pick2, c + 1, c)
+        bm = dr.select(pick2, bc2, bc)
+        move = has_c & (bm > xb)
+        hb.write(bm, pos, move)
+        hn.write(hn.read(cm, move), pos, move)
+        hv.write(hv.read(cm, move), pos, move)
+        return dr.select(move, cm, pos), move, hb, hn, hv
+
+    pos, _, hb, hn, hv = dr.while_loop((dr.zeros(mi.UInt32, lanes), nheap > 0, hb, hn, hv),
+                                       down_cond, down_body)
+    has_any = nheap > 0
+    hb.write(xb, pos, has_any)
+    hn.write(xn, pos, has_any)
+    hv.write(xv, pos, has_any)
+    return hb, hn, hv
+
+
+def _push(hb, hn, hv, nheap: mi.UInt32, entry: tuple, active: mi.Bool):
+    """Max-heap of ``nheap`` entries: append ``entry`` where ``active`` and sift it up."""
+    b, node, value = entry
+
+    def up_cond(pos, going, hb, hn, hv):
+        return going & (pos > 0)
+
+    def up_body(pos, going, hb, hn, hv):
+        parent = (pos - 1) // 2
+        bp = hb.read(parent)
+        move = bp < b
+        hb.write(bp, pos, move)
+        hn.write(hn.read(parent, move), pos, move)
+        hv.write(hv.read(parent, move), pos, move)
+        return dr.select(move, parent, pos), move, hb, hn, hv
+
+    pos, _, hb, hn, hv = dr.while_loop((mi.UInt32(nheap), active, hb, hn, hv), up_cond, up_body)
+    hb.write(b, pos, active)
+    hn.write(node, pos, active)
+    hv.write(value, pos, active)
+    return hb, hn, hv

@@ -198,73 +198,7 @@ def build_slices(x6d, valid, max_slice_size: int) -> Slices:
         if not split.any():
             break
         levels += 1
-        sp = np.nonzero(split)[0]
-        k = len(sp)
-        sizes_sp = counts[sp]
-        seg_start = np.concatenate([[0], np.cumsum(sizes_sp)[:-1]])
-        total = int(sizes_sp.sum())
-        seg = segment_ids(seg_start, total)
-        seg_start_dr = mi.UInt32(seg_start.astype(np.uint32))
-        local = dr.arange(mi.UInt32, total) - dr.gather(mi.UInt32, seg_start_dr, seg)
-        pos = dr.gather(mi.UInt32, mi.UInt32(starts[sp].astype(np.uint32)), seg) + local
-        pid = dr.gather(mi.UInt32, perm, pos)
-        # coordinates are kept in node order (Xv[d][position]): reading a node is sequential
-        coords = [dr.gather(mi.Float, Xv[d], pos) for d in range(6)]
-        dr.eval(pid, coords)
-        lo_np, hi_np = _segment_bounds(coords, seg_start, sizes_sp)
-        ext = hi_np - lo_np
-        axis = np.argmax(ext, axis=1)
-        rows = np.arange(k)
-        centre = (0.5 * (lo_np[rows, axis] + hi_np[rows, axis])).astype(np.float32)
-        halves = ext[rows, axis] <= 0  # all points identical: split by index halves
-
-        axis_seg = dr.gather(mi.UInt32, mi.UInt32(axis.astype(np.uint32)), seg)
-        coord_axis = coords[0]
-        for d in range(1, 6):
-            coord_axis = dr.select(axis_seg == d, coords[d], coord_axis)
-        coord_axis = mi.Float(coord_axis)
-        dr.eval(coord_axis)
-        half_size = dr.gather(mi.UInt32, mi.UInt32((sizes_sp // 2).astype(np.uint32)), seg)
-        centre_seg = dr.gather(mi.Float, mi.Float(centre), seg)
-
-        seg_last = _u32(seg_start + sizes_sp - 1)
-
-        def left_flags(halves_np, coord_axis=coord_axis, half_size=half_size, centre_seg=centre_seg,
-                       seg=seg, local=local, seg_last=seg_last, seg_start_dr=seg_start_dr):
-            """Left flags, their exclusive prefix sum and the left count of every node (no atomics:
-            a node's count is a difference of the prefix sum, and the top nodes hold all points)."""
-            h = dr.gather(mi.Bool, mi.Bool(halves_np), seg)
-            left = dr.select(h, local < half_size, coord_axis < centre_seg)
-            pre = dr.prefix_sum(mi.UInt32(left))
-            dr.eval(left, pre)
-            end = dr.gather(mi.UInt32, pre, seg_last) + mi.UInt32(dr.gather(mi.Bool, left, seg_last))
-            nleft = end - dr.gather(mi.UInt32, pre, seg_start_dr)
-            return left, pre, nleft.numpy().astype(np.int64)
-
-        left, pre, nleft = left_flags(halves)
-        bad = (nleft == 0) | (nleft == sizes_sp)
-        if bad.any():  # the centre cut left one side empty (float rounding): split those by halves
-            left, pre, nleft = left_flags(halves | bad)
-        # Stable partition of every node's range: left points first, in their current order.
-        rank_left = pre - dr.gather(mi.UInt32, pre, dr.gather(mi.UInt32, seg_start_dr, seg))
-        nleft_seg = dr.gather(mi.UInt32, mi.UInt32(nleft.astype(np.uint32)), seg)
-        new_local = dr.select(left, rank_left, nleft_seg + local - rank_left)
-        new_pos = dr.gather(mi.UInt32, mi.UInt32(starts[sp].astype(np.uint32)), seg) + new_local
-        dr.eval(new_pos)
-        dr.scatter(perm, pid, new_pos)
-        for d in range(6):
-            dr.scatter(Xv[d], coords[d], new_pos)
-        dr.eval(perm, Xv)
-        # Children replace their parent in place, so nodes stay sorted by start.
-        reps = np.where(split, 2, 1)
-        new_starts = np.repeat(starts, reps)
-        new_counts = np.repeat(counts, reps)
-        first = np.cumsum(reps) - reps  # index of each parent's first child
-        fl, fr = first[sp], first[sp] + 1
-        new_counts[fl] = nleft
-        new_starts[fr] = starts[sp] + nleft
-        new_counts[fr] = counts[sp] - nleft
-        starts, counts = new_starts, new_counts
+        starts, counts = _split_nodes(perm, Xv, starts, counts, split)
 
     r = len(counts)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
@@ -277,6 +211,80 @@ def build_slices(x6d, valid, max_slice_size: int) -> Slices:
         centers[:, d] = _segment_sum64(Xv[d], offsets[:-1], offsets[1:]) / counts  # Xv is in node order
     dr.eval(slice_id, order)
     return Slices(slice_id, r, centers, counts, order, offsets, levels)
+
+
+def _split_nodes(perm: mi.UInt32, Xv: list, starts: np.ndarray, counts: np.ndarray,
+                 split: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One round of :func:`build_slices`: split every node with ``split`` at the centre of its widest
+    axis (by index halves where that cannot separate it), partitioning ``perm`` and ``Xv`` in place.
+    Returns the new node starts and counts (children replace their parent, so nodes stay sorted)."""
+    sp = np.nonzero(split)[0]
+    k = len(sp)
+    sizes_sp = counts[sp]
+    seg_start = np.concatenate([[0], np.cumsum(sizes_sp)[:-1]])
+    total = int(sizes_sp.sum())
+    seg = segment_ids(seg_start, total)
+    seg_start_dr = mi.UInt32(seg_start.astype(np.uint32))
+    local = dr.arange(mi.UInt32, total) - dr.gather(mi.UInt32, seg_start_dr, seg)
+    pos = dr.gather(mi.UInt32, mi.UInt32(starts[sp].astype(np.uint32)), seg) + local
+    pid = dr.gather(mi.UInt32, perm, pos)
+    # coordinates are kept in node order (Xv[d][position]): reading a node is sequential
+    coords = [dr.gather(mi.Float, Xv[d], pos) for d in range(6)]
+    dr.eval(pid, coords)
+    lo_np, hi_np = _segment_bounds(coords, seg_start, sizes_sp)
+    ext = hi_np - lo_np
+    axis = np.argmax(ext, axis=1)
+    rows = np.arange(k)
+    centre = (0.5 * (lo_np[rows, axis] + hi_np[rows, axis])).astype(np.float32)
+    halves = ext[rows, axis] <= 0  # all points identical: split by index halves
+
+    axis_seg = dr.gather(mi.UInt32, mi.UInt32(axis.astype(np.uint32)), seg)
+    coord_axis = coords[0]
+    for d in range(1, 6):
+        coord_axis = dr.select(axis_seg == d, coords[d], coord_axis)
+    coord_axis = mi.Float(coord_axis)
+    dr.eval(coord_axis)
+    half_size = dr.gather(mi.UInt32, mi.UInt32((sizes_sp // 2).astype(np.uint32)), seg)
+    centre_seg = dr.gather(mi.Float, mi.Float(centre), seg)
+
+    seg_last = _u32(seg_start + sizes_sp - 1)
+
+    def left_flags(halves_np, coord_axis=coord_axis, half_size=half_size, centre_seg=centre_seg,
+                   seg=seg, local=local, seg_last=seg_last, seg_start_dr=seg_start_dr):
+        """Left flags, their exclusive prefix sum and the left count of every node (no atomics:
+        a node's count is a difference of the prefix sum, and the top nodes hold all points)."""
+        h = dr.gather(mi.Bool, mi.Bool(halves_np), seg)
+        left = dr.select(h, local < half_size, coord_axis < centre_seg)
+        pre = dr.prefix_sum(mi.UInt32(left))
+        dr.eval(left, pre)
+        end = dr.gather(mi.UInt32, pre, seg_last) + mi.UInt32(dr.gather(mi.Bool, left, seg_last))
+        nleft = end - dr.gather(mi.UInt32, pre, seg_start_dr)
+        return left, pre, nleft.numpy().astype(np.int64)
+
+    left, pre, nleft = left_flags(halves)
+    bad = (nleft == 0) | (nleft == sizes_sp)
+    if bad.any():  # the centre cut left one side empty (float rounding): split those by halves
+        left, pre, nleft = left_flags(halves | bad)
+    # Stable partition of every node's range: left points first, in their current order.
+    rank_left = pre - dr.gather(mi.UInt32, pre, dr.gather(mi.UInt32, seg_start_dr, seg))
+    nleft_seg = dr.gather(mi.UInt32, mi.UInt32(nleft.astype(np.uint32)), seg)
+    new_local = dr.select(left, rank_left, nleft_seg + local - rank_left)
+    new_pos = dr.gather(mi.UInt32, mi.UInt32(starts[sp].astype(np.uint32)), seg) + new_local
+    dr.eval(new_pos)
+    dr.scatter(perm, pid, new_pos)
+    for d in range(6):
+        dr.scatter(Xv[d], coords[d], new_pos)
+    dr.eval(perm, Xv)
+    # Children replace their parent in place, so nodes stay sorted by start.
+    reps = np.where(split, 2, 1)
+    new_starts = np.repeat(starts, reps)
+    new_counts = np.repeat(counts, reps)
+    first = np.cumsum(reps) - reps  # index of each parent's first child
+    fl, fr = first[sp], first[sp] + 1
+    new_counts[fl] = nleft
+    new_starts[fr] = starts[sp] + nleft
+    new_counts[fr] = counts[sp] - nleft
+    return new_starts, new_counts
 
 
 def neighbors(centers: np.ndarray, k: int, chunk: int = 512) -> np.ndarray:
