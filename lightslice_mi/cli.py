@@ -2,6 +2,7 @@
 
     lightslice render [SCENE.xml] --integrator lightslice --spp 4 --resolution 320x180 \\
         --set num_vpls=100000 --set columns=300 -o out.exr [--slices slices.png] [--matrix R.png]
+    lightslice render scene.xml -r 1280x720 --reference-pixels 4096    # + error against exact sums
     lightslice compare out.exr reference.exr
 
 ``render`` writes the EXR, a tonemapped PNG beside it and a JSON of statistics (time per stage,
@@ -58,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--output", "-o", default=None, help="output EXR (default: <scene>_<integrator>.exr)")
     r.add_argument("--slices", default=None, help="LightSlice: write the slice map PNG here")
     r.add_argument("--matrix", default=None, help="LightSlice/MRCS: write a picture of R here")
+    r.add_argument("--reference-pixels", type=_positive, default=None, metavar="N",
+                   help="also compute the exact VPL sums on ~N pixels (tiles; same gather points and VPLs) "
+                        "and report the render's error against them with a 95 %% bootstrap interval")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress display")
     add_compare_arguments(sub.add_parser("compare", help="error metrics of IMAGE against REF"))
     return parser
@@ -118,6 +122,8 @@ def render_command(args: argparse.Namespace) -> int:
                  load_seconds=load_seconds, output=str(out))
     if not np.all(np.isfinite(img)):
         raise LightsliceError(f"render produced non-finite pixels ({int((~np.isfinite(img)).sum())} values)")
+    if args.reference_pixels:
+        _reference_errors(integrator, scene, img, args, out, stats)
     if args.slices:
         _write_picture(integrator, "slice_map", args.slices)
     if args.matrix:
@@ -128,6 +134,30 @@ def render_command(args: argparse.Namespace) -> int:
         png, js = out.with_suffix(".png").name, out.with_suffix(".json").name
         print(f"wrote {out} ({seconds:.2f} s) + {png}, {js}")
     return 0
+
+
+def _reference_errors(integrator: Any, scene: Any, img: Any, args: argparse.Namespace, out: Path,
+                      stats: dict[str, Any]) -> None:
+    """``--reference-pixels``: exact sums on a pixel subset, errors into the JSON and on stdout."""
+    import numpy as np
+
+    from lightslice_mi.core.reference import check_render
+    from lightslice_mi.io.exr import write_exr
+
+    if not hasattr(integrator, "last_gather"):
+        raise LightsliceError(f"--reference-pixels needs one of this package's integrators "
+                              f"(lightslice, mrcs, lightcuts, vpl), not {args.integrator!r}")
+    errors, ref = check_render(integrator, scene, img, args.reference_pixels, args.seed)
+    ref_path = out.with_name(out.stem + "_reference_subset.exr")
+    write_exr(ref_path, np.nan_to_num(ref.image, nan=0.0))
+    stats["reference_subset"] = {**errors.summary(), "gather_points": ref.gather_points,
+                                 "shadow_rays": ref.shadow_rays, "seconds": ref.seconds,
+                                 "image": str(ref_path)}
+    lo, hi = errors.avg_rel_error_ci
+    print(f"error against the exact sums on {errors.pixels} pixels ({errors.tiles} tiles, "
+          f"{ref.seconds:.1f} s): avg. relative {100 * errors.avg_rel_error:.2f} % "
+          f"(95 % interval {100 * lo:.2f}-{100 * hi:.2f} %), L2 {errors.l2_error:.4g} "
+          f"({errors.l2_error_ci[0]:.4g}-{errors.l2_error_ci[1]:.4g})")
 
 
 def _write_picture(integrator: Any, method: str, path: str) -> None:

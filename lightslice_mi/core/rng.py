@@ -31,6 +31,8 @@ class Stream(IntEnum):
     SLICE_ROWS = 0x51CE
     MRCS_ROWS = 101  # numpy seed offset (default_rng(seed + 101)) of MRCS's stratified rows
     LIGHT_TREE = 0x11C7  # lightcuts' tree build (random split candidates)
+    REFERENCE_PIXELS = 0x7E5F  # tiles of the exact reference on a pixel subset
+    REFERENCE_BOOTSTRAP = 0xB007  # its bootstrap resamples
 
 
 #: Particle batches per render (the streams PARTICLES .. PARTICLES + PARTICLE_BATCHES - 1).
