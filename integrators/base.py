@@ -84,6 +84,16 @@ class ManyLightsIntegrator(ADIntegrator):
         self.last_vpls = None
         self.last_gather = None
 
+    #: The subclass's own progress stages (names as reported) with rough shares of a render's time.
+    STAGES: dict[str, float] = {}
+
+    def progress_stages(self) -> dict[str, float]:
+        """Stages of a render in order, with rough shares of its time (for the progress display)."""
+        stages = {"gather points": 0.5, "VPLs": 0.5}
+        if self.vpl_candidates > 1:
+            stages["VPL importance"] = 1.0
+        return {**stages, **self.STAGES}
+
     # -- to be implemented by subclasses ---------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         """Estimate I(i) = sum_j A(i, j) for every gather point i (m values); fill ``stats``."""
@@ -112,7 +122,7 @@ class ManyLightsIntegrator(ADIntegrator):
             sensor = scene.sensors()[sensor]
         seed = int(seed[0] if hasattr(seed, "__len__") else seed)
         film = sensor.film()
-        progress = Progress(self.plugin_name)
+        progress = Progress(self.plugin_name, self.progress_stages())
         record = RenderStats(self.plugin_name)
         stats: dict[str, Any] = {}  # the integrator's own fields (RenderStats.extra)
         times = record.times

@@ -41,6 +41,7 @@ class LightcutsIntegrator(ManyLightsIntegrator):
 """ + parameter_table(PROPERTIES, BASE_NAMES)
 
     plugin_name = "lightcuts"
+    STAGES = {"cuts": 10.0}
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         t0 = time.perf_counter()

@@ -92,6 +92,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     """
 
     plugin_name = "lightslice"
+    STAGES = {"slicing": 0.5, "slice_sampling": 2.0, "lobe_setup": 0.5, "initial_clustering": 0.5,
+              "refinement": 2.0, "reconstruction": 8.0}
 
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)
@@ -110,20 +112,20 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             stats.update(slices=0, rows=0, columns=self.columns, exact=True)
             return estimate
 
-        with timed(times, "slicing"):
+        with timed(times, "slicing", A.progress):
             slices, max_size = slice_gather_points(A, self.max_slice_size)
-        with timed(times, "slice_sampling"):
+        with timed(times, "slice_sampling", A.progress):
             reduced = sample_slices(A, slices, seed)
         lobes = None
-        with timed(times, "lobe_setup"):
+        with timed(times, "lobe_setup", A.progress):
             if self.lobes:
                 reduced, lobes = split_lobes(A, slices, reduced)
-        with timed(times, "initial_clustering"):
+        with timed(times, "initial_clustering", A.progress):
             initial = cluster_columns(reduced.R, int(round(self.initial_fraction * self.columns)), seed)
         # glossy gather points without a lobe cone average K = glossy_samples representatives per cluster
         glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
         K = self.glossy_samples if len(glossy) else 1
-        with timed(times, "refinement"):
+        with timed(times, "refinement", A.progress):
             clusters, k = refine_slices(reduced.R, slices, initial, self.columns, self.neighbors, seed,
                                         gp.spp * K, self.local_share)
         estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, K, lobes, times)

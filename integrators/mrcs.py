@@ -39,6 +39,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
 """ + parameter_table(PROPERTIES, BASE_NAMES)
 
     plugin_name = "mrcs"
+    STAGES = {"row_sampling": 2.0, "columns": 8.0}
 
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)

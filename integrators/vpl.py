@@ -21,6 +21,7 @@ class VPLIntegrator(ManyLightsIntegrator):
 """ + parameter_table((), BASE_NAMES)
 
     plugin_name = "vpl"
+    STAGES = {"brute_force": 20.0}
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         return A.row_sums(stage="brute_force")

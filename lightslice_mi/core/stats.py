@@ -87,10 +87,15 @@ class RenderStats(Mapping):
 
 
 @contextmanager
-def timed(times: dict[str, float], stage: str):
-    """Add the wall time of the ``with`` block to ``times[stage]``."""
+def timed(times: dict[str, float], stage: str, progress=None):
+    """Add the wall time of the ``with`` block to ``times[stage]``; report its start and end to
+    ``progress(stage, fraction)`` if given (stages without finer progress of their own)."""
     t0 = time.perf_counter()
+    if progress is not None:
+        progress(stage, 0.0)
     try:
         yield
     finally:
         times[stage] = times.get(stage, 0.0) + time.perf_counter() - t0
+        if progress is not None:
+            progress(stage, 1.0)
