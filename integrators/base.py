@@ -17,6 +17,9 @@ from lightslice_mi.integrators.properties import Prop, describe, parameter_table
 from mitsuba.ad.integrators.common import ADIntegrator
 
 from lightslice_mi import check_variant
+from lightslice_mi.backend.jit import release_memory
+from lightslice_mi.core.budget import check as check_budget
+from lightslice_mi.core.budget import common_parts
 from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.gather import sample_gather_points
 from lightslice_mi.core.importance import PILOT_ROWS, select_vpls
@@ -84,6 +87,19 @@ class ManyLightsIntegrator(ADIntegrator):
         self.last_vpls = None
         self.last_gather = None
 
+    def memory_parts(self, m: int, n: int) -> dict[str, float]:
+        """Bytes of the subclass's own buffers for m gather points and n VPLs (:mod:`..core.budget`)."""
+        return {}
+
+    def check_memory(self, film: mi.Film, spp: int) -> float:
+        """Refuse a render that cannot fit in memory before allocating it; returns the estimate."""
+        size = film.crop_size()
+        if film.sample_border():
+            size += 2 * film.rfilter().border_size()
+        m = int(size[0]) * int(size[1]) * int(spp)
+        parts = {**common_parts(m, self.num_vpls, self.vpl_candidates), **self.memory_parts(m, self.num_vpls)}
+        return check_budget(self.plugin_name, parts, m, self.num_vpls, self.vpl_candidates)
+
     #: The subclass's own progress stages (names as reported) with rough shares of a render's time.
     STAGES: dict[str, float] = {}
 
@@ -130,6 +146,7 @@ class ManyLightsIntegrator(ADIntegrator):
 
         with dr.suspend_grad():
             sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
+            record.memory_estimate = self.check_memory(film, spp)
             progress.update("gather points", 0.0)
             t0 = time.perf_counter()
             gp = sample_gather_points(self, scene, sensor, sampler, self.max_depth)
@@ -157,6 +174,8 @@ class ManyLightsIntegrator(ADIntegrator):
                     useful = selection.usefulness
                     stats.update(selection.summary())
                     record.add_kernel(pool.stats.by_stage)
+                    del pool  # the candidates: num_vpls x vpl_candidates VPLs
+                    release_memory()
                     times["vpl_importance"] = selection.seconds
                 A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
                 A.progress = progress.update

@@ -23,6 +23,7 @@ import mitsuba as mi
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 
+from lightslice_mi.core.budget import LIGHT_TREE_NODE_BYTES
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.lightcuts.cut import lightcuts
 from lightslice_mi.lightcuts.tree import light_tree_from_vpls
@@ -42,6 +43,9 @@ class LightcutsIntegrator(ManyLightsIntegrator):
 
     plugin_name = "lightcuts"
     STAGES = {"cuts": 10.0}
+
+    def memory_parts(self, m: int, n: int) -> dict[str, float]:
+        return {"light tree": 2 * n * LIGHT_TREE_NODE_BYTES, "cuts": m * 16}
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         t0 = time.perf_counter()

@@ -9,6 +9,8 @@ import numpy as np
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 
+from lightslice_mi.backend.jit import release_memory
+from lightslice_mi.core.budget import ELEMENT_BYTES
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
@@ -20,8 +22,10 @@ from lightslice_mi.lightslice.pipeline import (
     refine_slices,
     sample_slices,
     slice_gather_points,
+    slice_size,
     split_lobes,
 )
+from lightslice_mi.lightslice.planning import BATCH_BYTES_PER_COLUMN, DEFAULT_BATCH_BYTES
 from lightslice_mi.lightslice.refinement import PerSliceClusters
 from lightslice_mi.lightslice.slicing import Slices
 
@@ -99,6 +103,13 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         super().__init__(props)
         self.last_result: LightSliceResult | None = None
 
+    def memory_parts(self, m: int, n: int) -> dict[str, float]:
+        # a kd-tree leaf holds between half and all of the slice size: at most 2 m / size slices
+        r = min(m, 2 * -(-m // slice_size(m, self.max_slice_size)))
+        return {"R": 2 * r * n * ELEMENT_BYTES,  # R and its lobe-masked copy
+                "refinement": min(DEFAULT_BATCH_BYTES, r * n * BATCH_BYTES_PER_COLUMN) + 13 * r * n,
+                "slices and estimate": m * 64}
+
     # ---------------------------------------------------------------------------------------------
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         gp = A.gp
@@ -125,9 +136,11 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         # glossy gather points without a lobe cone average K = glossy_samples representatives per cluster
         glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
         K = self.glossy_samples if len(glossy) else 1
+        release_memory()  # the refinement's batches and the reconstruction reuse nothing of the above
         with timed(times, "refinement", A.progress):
             clusters, k = refine_slices(reduced.R, slices, initial, self.columns, self.neighbors, seed,
                                         gp.spp * K, self.local_share)
+        release_memory()
         estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, K, lobes, times)
 
         r = slices.count

@@ -11,6 +11,7 @@ import numpy as np
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 
+from lightslice_mi.core.budget import ELEMENT_BYTES
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.io.pictures import matrix_picture
 from lightslice_mi.lightslice.clustering import initial_clusters
@@ -45,6 +46,12 @@ class MRCSIntegrator(ManyLightsIntegrator):
         super().__init__(props)
         self.last_R: mi.TensorXf | None = None
         self.last_assign: np.ndarray | None = None
+
+    def memory_parts(self, m: int, n: int) -> dict[str, float]:
+        rows = min(self.rows, m)
+        # R, its 48-dimensional projection for the split, and the split's state (a few words per entry)
+        return {"R": rows * n * ELEMENT_BYTES, "global split": 16 * n * ELEMENT_BYTES + 64 * n,
+                "estimate": m * 16}
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         gp = A.gp

@@ -24,3 +24,13 @@ def set_llvm_block_size(size: int) -> int | None:
         return old
     except (OSError, AttributeError):
         return None
+
+
+def release_memory() -> None:
+    """Return Dr.Jit's cached device allocations to the system (between the stages of a render).
+
+    Freed arrays stay in Dr.Jit's allocation cache, which serves only requests of the same size class:
+    without a release the resident peak is the sum of every stage's own peak, not their maximum.
+    """
+    dr.sync_thread()
+    dr.flush_malloc_cache()

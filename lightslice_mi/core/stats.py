@@ -32,6 +32,7 @@ class RenderStats(Mapping):
     vpls_direct: int = 0
     vpls_indirect: int = 0
     light_paths: int = 0
+    memory_estimate: float = 0.0  # bytes, from lightslice_mi.core.budget
     times: dict[str, float] = field(default_factory=dict)
     kernel: dict[str, tuple[int, float]] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -62,6 +63,7 @@ class RenderStats(Mapping):
             "integrator": self.integrator, "pixels": self.pixels, "spp": self.spp,
             "gather_points": self.gather_points, "vpls": self.vpls, "vpls_direct": self.vpls_direct,
             "vpls_indirect": self.vpls_indirect, "light_paths": self.light_paths,
+            "memory_estimate_gib": self.memory_estimate / 2**30,
         }
         out.update(self.extra)
         for stage, (elements, _) in self.kernel.items():

@@ -98,13 +98,18 @@ class LightSliceResult:
     lobes: LobeSplit | None
 
 
+def slice_size(m: int, max_slice_size: int = 0) -> int:
+    """The largest slice: ``max_slice_size``, or the automatic m / ``TARGET_SLICES`` rule."""
+    return max_slice_size or max(MIN_SLICE_SIZE, -(-m // TARGET_SLICES))
+
+
 def slice_gather_points(A: TransportMatrix, max_slice_size: int = 0) -> tuple[Slices, int]:
     """Step 1: slices S_i of at most ``max_slice_size`` gather points (0 = the automatic rule)."""
     gp = A.gp
     bbox = A.scene.bbox()
     scale = float(dr.mean(bbox.extents())) / NORMAL_SCALE_DIVISOR if bbox.valid() else 1.0
     x6 = embed_6d(gp.si.p, gp.si.sh_frame.n, gp.valid, scale)
-    size = max_slice_size or max(MIN_SLICE_SIZE, -(-gp.m // TARGET_SLICES))
+    size = slice_size(gp.m, max_slice_size)
     return build_slices(x6, gp.valid, size), size
 
 

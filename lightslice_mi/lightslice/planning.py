@@ -26,7 +26,9 @@ from lightslice_mi.lightslice.clustering import column_norms
 #: Default of ``refine_clusters(min_local_share=...)``.
 DEFAULT_MIN_LOCAL_SHARE = 1e-3
 #: Default memory budget (bytes) for the per-batch refinement state.
-DEFAULT_BATCH_BYTES = 2_000_000_000
+DEFAULT_BATCH_BYTES = 1_000_000_000
+#: Resident bytes per column of a slice in a batch (full state, local norms, set-up temporaries).
+BATCH_BYTES_PER_COLUMN = 44
 #: Per-slice refinement clusters the luminance of L_i's columns (k+1 coordinates) instead of RGB (3(k+1))
 #: when L_i has at least LUMINANCE_MIN_ROWS rows (with one row every luminance column is the same
 #: direction, and nothing could be split).
@@ -138,7 +140,8 @@ def plan_batches(gl: GlobalColumns, rows: np.ndarray, min_share: float, budget_b
     """Greedy batches of consecutive slices whose refinement state fits ``budget_bytes``.
 
     A pre-pass computes the local norms ||L_p^i|| and the splittable columns E_i of every slice; a
-    slice then costs ~32 bytes per column (full state, local norms and set-up temporaries) plus
+    slice then costs ``BATCH_BYTES_PER_COLUMN`` per column (full state, local norms and set-up
+    temporaries, as measured: docs/design.md) plus
     (8 ceil((dim+2)/2) + 12) bytes per splittable column (the compact state). The pre-pass keeps
     its norms and flags (5 bytes per entry of R's r x n, a fraction of R itself) so that no batch
     computes them again: returns ``(batches, pre)`` with ``pre(a, b)`` -> (norms, flags) of slices
@@ -165,7 +168,7 @@ def plan_batches(gl: GlobalColumns, rows: np.ndarray, min_share: float, budget_b
             dr.eval(w_all, f_all)
     if keep and w_all is None:  # one chunk: it holds every slice
         w_all, f_all = w, flag
-    cost = 32 * n + E * (8 * npk + 12)
+    cost = BATCH_BYTES_PER_COLUMN * n + E * (8 * npk + 12)
     out, a = [], 0
     while a < nsl:
         b, acc = a, 0

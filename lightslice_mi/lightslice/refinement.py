@@ -599,7 +599,7 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
         num_clusters_per_slice: budget of clusters with a representative per slice.
         seed: random seed (results do not depend on ``batch_slices``).
         batch_slices: slices refined together; default: as many as keep the state under
-            ``DEFAULT_BATCH_BYTES`` (2 GB), planned from the slices' splittable column counts.
+            ``DEFAULT_BATCH_BYTES`` (1 GB), planned from the slices' splittable column counts.
         num_reps: s, representatives per cluster (= gather points per pixel).
         nbins: bins of the cut search.
         min_local_share: share of the local norm left unsplit per slice (0: only exact zeros).
