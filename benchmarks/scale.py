@@ -1,0 +1,195 @@
+"""LightSlice at the resolutions users render (issue 13): time per stage, peak memory, rays, error.
+
+    python -m benchmarks.scale [--sizes everyday paper large] [--scenes sponza/sunsky.xml ...]
+                               [--reference-pixels 4096]
+
+Sizes: everyday = 1280x720, 4 spp, 300k VPLs; paper = 1280x720, 9 spp, 500k VPLs; large = 1920x1080,
+4 spp, 1M VPLs (max_depth 8, seed 0, LightSlice at its defaults). Every render runs in a process of
+its own (``lightslice render ... --reference-pixels N``), so its peak resident memory is its own (from
+``wait4``). Reported per render: wall time and the time of each stage, peak RSS, shadow rays and rays
+per pixel, slices and gather points per slice, the ray-tracing share (the stages' kernel time over the
+total, and the raw estimate: shadow rays at the raw ``scene.ray_test`` rate, measured on the same scene
+and VPL count with :func:`benchmarks.throughput.raw_ray_test`, over the total), the error against the
+exact VPL sums on ~N pixels with its 95 % interval (:mod:`lightslice_mi.core.reference`), and the
+brute-force ``vpl`` time extrapolated from the rate of those exact sums. Writes
+``results/scale.md`` / ``.json`` / ``.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import lightslice_mi  # noqa: F401  (selects libLLVM before mitsuba loads drjit)
+
+# isort: split
+import mitsuba as mi  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.common import RESULTS, ROOT, md_table, shared_scenes, write_results  # noqa: E402
+from benchmarks.throughput import raw_ray_test  # noqa: E402
+from lightslice_mi.core.gather import sample_gather_points  # noqa: E402
+from lightslice_mi.core.kernel import TransportMatrix  # noqa: E402
+from lightslice_mi.progress import set_quiet  # noqa: E402
+
+SIZES = {
+    "everyday": {"resolution": (1280, 720), "spp": 4, "vpls": 300_000},
+    "paper": {"resolution": (1280, 720), "spp": 9, "vpls": 500_000},
+    "large": {"resolution": (1920, 1080), "spp": 4, "vpls": 1_000_000},
+}
+SCENES = ["sponza/sunsky.xml", "veach-ajar/scene.xml", "staircase2/scene.xml", "sponza/envmap.xml"]
+RAW_ROWS = 512
+
+
+def render(scene: str, size: dict, pixels: int, out: Path) -> dict:
+    """One CLI render in its own process; its JSON record plus wall time and peak RSS."""
+    w, h = size["resolution"]
+    cmd = [sys.executable, "-m", "lightslice_mi", "render", str(shared_scenes() / scene), "-r", f"{w}x{h}",
+           "--spp", str(size["spp"]), "-D", f"num_vpls={size['vpls']}", "--reference-pixels", str(pixels),
+           "-q", "-o", str(out)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    stdout, stderr = proc.stdout.read(), proc.stderr.read()
+    if os.waitstatus_to_exitcode(status) != 0:
+        return {"failed": (stderr.strip().splitlines() or ["?"])[-1], "wall_seconds": wall}
+    rec = json.loads(out.with_suffix(".json").read_text())
+    rec.update(wall_seconds=wall, peak_rss_gib=usage.ru_maxrss / 2**20, stdout=stdout.strip())
+    return rec
+
+
+def raw_rate(scene: str, num_vpls: int) -> float:
+    """Raw ``ray_test`` rays per second on the scene (160x90 gather points, ``num_vpls`` VPLs)."""
+    sc = mi.load_file(str(shared_scenes() / scene), resx=160, resy=90, spp=1, integrator="path", max_depth=8)
+    integ = mi.load_dict({"type": "vpl", "num_vpls": num_vpls, "vpl_candidates": 1})
+    sensor = sc.sensors()[0]
+    sampler, _ = integ.prepare(sensor=sensor, seed=0, spp=1, aovs=[])
+    gp = sample_gather_points(integ, sc, sensor, sampler, 8)
+    from lightslice_mi.core.region import camera_region
+    from lightslice_mi.core.vpl import generate_vpls
+
+    vpls = generate_vpls(sc, num_vpls, 8, 0, camera_region(sc, gp), integ.aim_share)
+    A = TransportMatrix(sc, gp, vpls, integ.clamp, 8)
+    valid = np.flatnonzero(np.asarray(gp.valid, dtype=bool))
+    rows = valid[np.linspace(0, len(valid) - 1, min(RAW_ROWS, len(valid))).astype(int)]
+    raw_ray_test(A, rows[:4])  # compile
+    rays, secs = raw_ray_test(A, rows)
+    return rays / secs
+
+
+def summarise(scene: str, size_name: str, size: dict, rec: dict, rate: float) -> dict:
+    row = {"scene": scene, "size": size_name, "resolution": "x".join(map(str, size["resolution"])),
+           "spp": size["spp"], "vpls": size["vpls"]}
+    if "failed" in rec:
+        return {**row, "failed": rec["failed"], "seconds": rec["wall_seconds"]}
+    t = rec["times"]
+    ref = rec.get("reference_subset", {})
+    m = rec["gather_points"]
+    vpl_rate = ref.get("shadow_rays", 0) / ref["seconds"] if ref.get("seconds") else float("nan")
+    own = rec["shadow_rays"]
+    return {**row, "seconds": t["total"], "wall_seconds": rec["wall_seconds"],
+            "peak_rss_gib": rec["peak_rss_gib"],
+            "memory_estimate_gib": rec.get("memory_estimate_gib"), "gather_points": m,
+            "slices": rec.get("slices"), "gp_per_slice": m / max(rec.get("slices") or 1, 1),
+            "shadow_rays": own, "rays_per_pixel": rec["rays_per_pixel"],
+            "tracing_share": rec["tracing_share"], "raw_rate": rate,
+            "raw_share": own / rate / t["total"] if rate > 0 else float("nan"),
+            "reconstruction_rate": rec.get("reconstruction_rays", 0) / t["reconstruction"]
+            if t.get("reconstruction") else float("nan"),
+            "error": ref.get("avg_rel_error"), "error_ci": ref.get("avg_rel_error_ci"),
+            "l2": ref.get("l2_error"), "reference_pixels": ref.get("pixels"),
+            "reference_seconds": ref.get("seconds"), "vpl_seconds_est": m * size["vpls"] / vpl_rate,
+            "times": t}
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in rows if "failed" not in r]
+    if not ok:
+        return
+    stages = ["gather", "vpls", "vpl_importance", "slicing", "slice_sampling", "initial_clustering",
+              "refinement", "reconstruction"]
+    fig, ax = plt.subplots(figsize=(9, 0.5 * len(ok) + 1.5))
+    left = np.zeros(len(ok))
+    for st in stages:
+        v = np.array([r["times"].get(st, 0.0) for r in ok])
+        ax.barh(range(len(ok)), v, left=left, label=st)
+        left += v
+    ax.set_yticks(range(len(ok)), [f"{r['scene']} {r['size']}" for r in ok])
+    ax.set_xlabel("seconds")
+    ax.legend(fontsize=7, ncol=4, loc="lower right")
+    ax.set_title("LightSlice time per stage")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", nargs="*", default=["everyday"], choices=list(SIZES))
+    ap.add_argument("--scenes", nargs="*", default=SCENES)
+    ap.add_argument("--reference-pixels", type=int, default=4096)
+    args = ap.parse_args(argv)
+    set_quiet(True)
+    rows, rates = [], {}
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for size_name in args.sizes:
+            size = SIZES[size_name]
+            for scene in args.scenes:
+                key = (scene, size["vpls"])
+                if key not in rates:
+                    rates[key] = raw_rate(scene, size["vpls"])
+                rec = render(scene, size, args.reference_pixels, Path(tmp) / "out.exr")
+                row = summarise(scene, size_name, size, rec, rates[key])
+                rows.append(row)
+                msg = row.get("failed") or (f"{row['seconds']:.0f} s, peak {row['peak_rss_gib']:.1f} GiB, "
+                                            f"error {100 * row['error']:.2f} %")
+                print(f"{scene:22s} {size_name:9s} {msg}  ({(time.perf_counter() - t_start) / 60:.1f} min)",
+                      flush=True)
+                data = {"sizes": {k: SIZES[k] for k in args.sizes}, "rows": rows,
+                        "minutes": (time.perf_counter() - t_start) / 60}
+                table = [{**r, "error_pct": 100 * r["error"] if r.get("error") is not None else None,
+                          "ci": "{:.2f}-{:.2f}".format(*(100 * np.array(r["error_ci"]))) if r.get("error_ci")
+                          else "", "raw_rate_m": r.get("raw_rate", 0) / 1e6,
+                          "rec_rate_m": r.get("reconstruction_rate", 0) / 1e6,
+                          "stage_times": " / ".join(f"{r['times'].get(s, 0):.0f}" for s in
+                                                    ("vpl_importance", "slice_sampling", "refinement",
+                                                     "reconstruction")) if "times" in r else ""}
+                         for r in rows]
+                md = ("LightSlice at its defaults, max_depth 8, seed 0; each render in its own process. "
+                      "Error: average relative error against the exact VPL sums on the reference pixels "
+                      "(95 % bootstrap interval). Stages: VPL importance / slice sampling / refinement / "
+                      "reconstruction seconds. Tracing: the stages' kernel share of the time; raw: shadow "
+                      "rays at the raw `ray_test` rate over the time. vpl est.: the brute force's time at "
+                      "the rate of the exact sums.\n\n")
+                md += md_table(table, [("scene", "scene"), ("size", "size"), ("resolution", "pixels"),
+                                       ("spp", "spp"), ("vpls", "VPLs"), ("seconds", "time (s)"),
+                                       ("stage_times", "stages (s)"), ("peak_rss_gib", "peak RSS (GiB)"),
+                                       ("memory_estimate_gib", "estimate (GiB)"), ("slices", "slices"),
+                                       ("gp_per_slice", "gp/slice"), ("rays_per_pixel", "rays/pixel"),
+                                       ("tracing_share", "tracing"), ("raw_share", "raw"),
+                                       ("rec_rate_m", "recon. M el/s"), ("raw_rate_m", "raw M rays/s"),
+                                       ("error_pct", "error %"), ("ci", "95 % interval"),
+                                       ("reference_pixels", "ref. pixels"),
+                                       ("vpl_seconds_est", "vpl est. (s)"),
+                                       ("failed", "failed")])
+                md += f"\nTotal {data['minutes']:.1f} min.\n"
+                write_results("scale", data, md)
+    plot(rows, RESULTS / "scale.png")
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
