@@ -12,7 +12,7 @@ total, and the raw estimate: shadow rays at the raw ``scene.ray_test`` rate, mea
 and VPL count with :func:`benchmarks.throughput.raw_ray_test`, over the total), the error against the
 exact VPL sums on ~N pixels with its 95 % interval (:mod:`lightslice_mi.core.reference`), and the
 brute-force ``vpl`` time extrapolated from the rate of those exact sums. Writes
-``results/scale.md`` / ``.json`` / ``.png``.
+``results/scale.md`` / ``.json`` / ``.png`` (``scale_<sizes>.*`` for sizes other than everyday).
 """
 
 from __future__ import annotations
@@ -143,6 +143,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     set_quiet(True)
     rows, rates = [], {}
+    name = "scale" if args.sizes == ["everyday"] else "scale_" + "_".join(args.sizes)
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         for size_name in args.sizes:
@@ -186,8 +187,8 @@ def main(argv: list[str] | None = None) -> None:
                                        ("vpl_seconds_est", "vpl est. (s)"),
                                        ("failed", "failed")])
                 md += f"\nTotal {data['minutes']:.1f} min.\n"
-                write_results("scale", data, md)
-    plot(rows, RESULTS / "scale.png")
+                write_results(name, data, md)
+    plot(rows, RESULTS / f"{name}.png")
     print(md)
 
 
