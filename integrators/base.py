@@ -21,7 +21,7 @@ from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.budget import check as check_budget
 from lightslice_mi.core.budget import common_parts
 from lightslice_mi.core.color import channel_luminance
-from lightslice_mi.core.gather import sample_gather_points
+from lightslice_mi.core.gather import sample_gather_points, splat
 from lightslice_mi.core.importance import PILOT_ROWS, select_vpls
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.region import camera_region
@@ -199,14 +199,7 @@ class ManyLightsIntegrator(ADIntegrator):
                     times[key] = secs
 
             t0 = time.perf_counter()
-            block = film.create_block()
-            block.set_coalesce(block.coalesce() and spp >= 4)
-            ADIntegrator._splat_to_block(block, film, gp.pos, value=value, weight=1.0,
-                                         alpha=dr.select(gp.valid | (dr.max(gp.emission) > 0), 1.0, 0.0),
-                                         aovs=[], wavelengths=gp.wavelengths)
-            film.put_block(block)
-            image = film.develop()
-            dr.eval(image)
+            image = splat(film, gp, value)
             dr.sync_thread()
             times["splat"] = time.perf_counter() - t0
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+from mitsuba.ad.integrators.common import ADIntegrator
 
 
 @dataclass
@@ -150,3 +151,16 @@ def sample_gather_points(
         spp=spp,
         grid=(int(grid[0]), int(grid[1])),
     )
+
+
+def splat(film: mi.Film, gp: GatherPoints, value: mi.Spectrum) -> mi.TensorXf:
+    """The film's image of per-gather-point values, through its own reconstruction filter."""
+    block = film.create_block()
+    block.set_coalesce(block.coalesce() and gp.spp >= 4)
+    alpha = dr.select(gp.valid | (dr.max(gp.emission) > 0), 1.0, 0.0)
+    ADIntegrator._splat_to_block(block, film, gp.pos, value=value, weight=1.0, alpha=alpha, aovs=[],
+                                 wavelengths=gp.wavelengths)
+    film.put_block(block)
+    image = film.develop()
+    dr.eval(image)
+    return image

@@ -34,7 +34,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.gather import GatherPoints
+from lightslice_mi.core.gather import GatherPoints, splat
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.errors import LightsliceError
@@ -156,21 +156,10 @@ def subset_reference(integrator, scene: mi.Scene, subset: PixelSubset, sensor: i
         A = TransportMatrix(scene, sub, vpls, integrator.clamp, integrator.max_depth)
         value = value + A.row_sums(STAGE)
         rays = A.stats.by_stage[STAGE][0]
-    image = develop(film, sub, value)
+    film.prepare([])
+    image = np.array(splat(film, sub, value), dtype=np.float64)[..., :3]
     image[~subset.mask] = np.nan
     return SubsetReference(subset, image, len(rows), rays, time.perf_counter() - t0)
-
-
-def develop(film: mi.Film, gp: GatherPoints, value: mi.Spectrum) -> np.ndarray:
-    """The film's image of the gather points' values (its own filter), as float64 RGB."""
-    film.prepare([])
-    block = film.create_block()
-    block.set_coalesce(block.coalesce() and gp.spp >= 4)
-    alpha = dr.select(gp.valid | (dr.max(gp.emission) > 0), 1.0, 0.0)
-    mi.ad.integrators.common.ADIntegrator._splat_to_block(
-        block, film, gp.pos, value=value, weight=1.0, alpha=alpha, aovs=[], wavelengths=gp.wavelengths)
-    film.put_block(block)
-    return np.array(film.develop(), dtype=np.float64)[..., :3]
 
 
 def _footprint_rows(gp: GatherPoints, film: mi.Film, subset: PixelSubset) -> np.ndarray:
