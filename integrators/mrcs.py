@@ -12,7 +12,7 @@ from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 
 from lightslice_mi.core.budget import ELEMENT_BYTES
-from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.kernel import TransportMatrix, coherent_order
 from lightslice_mi.io.pictures import matrix_picture
 from lightslice_mi.lightslice.clustering import initial_clusters
 from lightslice_mi.mrcs.clustering import select_representatives_global, split_clusters_global
@@ -86,7 +86,9 @@ class MRCSIntegrator(ManyLightsIntegrator):
             w = dr.gather(mi.Float, rep_w, slot)
             return dr.gather(mi.UInt32, rep_col, slot), w, w > 0
 
-        estimate = A.accumulate(c_max, pairs, stage="columns") if c_max > 0 else dr.zeros(mi.Spectrum, gp.m)
+        order = coherent_order(s, None, np.asarray(gp.valid))
+        estimate = A.accumulate(c_max, pairs, stage="columns", order=order) if c_max > 0 \
+            else dr.zeros(mi.Spectrum, gp.m)
         times["columns"] = time.perf_counter() - t0
 
         used = int(clusters.num_clusters[0]) if len(clusters.num_clusters) else 0

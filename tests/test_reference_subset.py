@@ -52,9 +52,10 @@ def test_interval_covers_the_full_image_error_at_320x180():
         assert lo <= rel <= hi and lo < errors.avg_rel_error < hi
         assert hi - lo < 0.5 * rel  # the interval says something
         assert ref.gather_points == 4096  # 1 spp, box filter: the subset's own rows only
-    # L2 is a sum over few bright pixels (heavy-tailed): its interval is checked on the first subset only
-    errors, _ = R.check_render(ls, scene, img, pixels=4096, seed=0)
-    assert errors.l2_error_ci[0] <= l2 <= errors.l2_error_ci[1]
+        assert errors.l2_error_ci[0] <= errors.l2_error <= errors.l2_error_ci[1]
+    # The full L2 is not asserted to lie in the interval: here a handful of pixels hold most of the
+    # squared error, and a 4096-pixel subset contains them or not (docs/design.md, "Exact sums").
+    assert l2 > 0
 
 
 def test_subset_is_deterministic_and_checked():

@@ -24,9 +24,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -34,7 +33,7 @@ from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.core.usefulness import Usefulness, usefulness_of
-from lightslice_mi.core.vpl import VPLs
+from lightslice_mi.core.vpl import VPLs, take
 
 #: Pilot gather points for the importance Phi_j (each costs one shadow ray per candidate).
 PILOT_ROWS = 256
@@ -89,22 +88,6 @@ def acceptance(phi: np.ndarray, n: int, floor: float = FLOOR) -> np.ndarray:
     return np.clip(phi / hi, p_min, 1.0)
 
 
-def subset(vpls: VPLs, keep: np.ndarray, scale: np.ndarray) -> VPLs:
-    """The VPLs ``keep`` (sorted indices) with intensities multiplied by ``scale`` (per kept VPL)."""
-    sel = mi.UInt32(keep.astype(np.uint32))
-    data = {}
-    for f in fields(VPLs):
-        if f.name in ("n_direct", "n_indirect", "light_paths", "stats"):
-            continue
-        x = getattr(vpls, f.name)
-        data[f.name] = dr.gather(type(x), x, sel)
-    data["intensity"] = data["intensity"] * mi.Float(scale.astype(np.float32))
-    dr.eval(*data.values())
-    n_direct = int(np.count_nonzero(keep < vpls.n_direct))
-    return VPLs(**data, n_direct=n_direct, n_indirect=len(keep) - n_direct,
-                light_paths=vpls.light_paths, stats=dict(vpls.stats))
-
-
 def select_vpls(candidates: TransportMatrix, n: int, seed: int,
                 pilot_rows: int = PILOT_ROWS, floor: float = FLOOR) -> tuple[VPLs, Selection]:
     """n VPLs chosen among the columns of ``candidates`` by their importance (module docstring)."""
@@ -116,7 +99,7 @@ def select_vpls(candidates: TransportMatrix, n: int, seed: int,
     pick = _pilot_rows(gp, pilot_rows, seed)
     phi = candidates.column_sums(mi.UInt32(pick.astype(np.uint32)), STAGE) if len(pick) else np.zeros(m)
     kept, scale = choose(acceptance(phi, n, floor), n, numpy_rng(seed, Stream.VPL_IMPORTANCE))
-    out = subset(vpls, kept, scale)
+    out = take(vpls, kept, scale)
     useful = usefulness_of(phi[kept] > 0, out.intensity, len(pick))
     return out, Selection(candidates=m, kept=len(kept), pilot_rows=len(pick),
                           lit_share=float(np.mean(phi > 0)), seconds=time.perf_counter() - t0,

@@ -33,6 +33,9 @@ from lightslice_mi.errors import LightsliceError
 
 #: Default number of matrix elements per fused kernel launch.
 DEFAULT_CHUNK = 1 << 23
+#: Fewest rows in a tile of :meth:`TransportMatrix.accumulate`: runs of rows long enough to fill
+#: SIMD packets with rays towards one column.
+MIN_TILE_ROWS = 256
 
 PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
 
@@ -59,6 +62,19 @@ def _side_normal(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
     """Shading normal flipped to the side w_i lies on (what a two-sided Lambertian lobe faces)."""
     side = dr.select(mi.Frame3f.cos_theta(si.wi) >= 0, 1.0, -1.0)
     return mi.Vector3f(si.sh_frame.n) * side
+
+
+def coherent_order(spp: int, group: np.ndarray | None = None, keep: np.ndarray | None = None) -> mi.UInt32:
+    """Rows sorted by (``group``, sample t = i mod ``spp``), image order within, for
+    :meth:`TransportMatrix.accumulate`: rows that share a group and a sample share their
+    representatives (e.g. a slice S_i's gather points of sample t), so neighbouring lanes trace
+    towards the same VPL. Rows where ``keep`` is False are left out (they contribute nothing)."""
+    m = len(group) if group is not None else len(keep)
+    idx = np.arange(m, dtype=np.int64)
+    key = idx % spp if group is None else group.astype(np.int64) * spp + idx % spp
+    if keep is not None:
+        idx, key = idx[keep], key[keep]
+    return mi.UInt32(idx[np.argsort(key, kind="stable")].astype(np.uint32))
 
 
 class TransportMatrix:
@@ -188,38 +204,64 @@ class TransportMatrix:
 
     # ------------------------------------------------------------------------------------------
     def accumulate(self, cols_per_row: int, pairs: PairFn, rows: int | None = None,
-                   stage: str = "elements", out: mi.Spectrum | None = None) -> mi.Spectrum:
-        """sum_k w(i, k) A(i, j(i, k)) for every row i < ``rows``, k < ``cols_per_row``.
+                   stage: str = "elements", out: mi.Spectrum | None = None,
+                   order: mi.UInt32 | None = None) -> mi.Spectrum:
+        """sum_k w(i, k) A(i, j(i, k)) for every row i < ``rows`` (or every row listed in ``order``),
+        k < ``cols_per_row``.
 
         ``pairs(i, k) -> (j, w, active)`` maps (row, slot) index arrays to the column, a weight and a
         mask: e.g. k itself for the brute-force row sum, or a slice's k-th cluster representative.
-        Work is tiled into (row block x slot block) chunks of at most ``self.chunk`` elements; offsets
-        are opaque so every chunk reuses one compiled kernel.
+
+        Lanes are slot-major: consecutive lanes are consecutive rows of ``order`` at the same slot k.
+        When neighbouring rows share their k-th column (the gather points of one slice and sample,
+        sorted together by :func:`coherent_order`), a SIMD packet's shadow rays leave from nearby
+        points towards the same VPL, which Embree traces several times faster than a packet of
+        unrelated rays. Each tile is evaluated into a buffer, then summed per row in a fixed order by
+        a second kernel, so the result does not depend on thread timing. Tiles hold at most
+        ``self.chunk`` elements; offsets are opaque so every tile reuses one compiled kernel.
         """
         rows = self.m if rows is None else rows
         out = dr.zeros(mi.Spectrum, rows) if out is None else out
-        if rows == 0 or cols_per_row == 0:
+        count = rows if order is None else dr.width(order)
+        if count == 0 or cols_per_row == 0:
             return out
-        # pairs whose mask is set, counted in the same kernel: the shadow rays the stage requests
-        active_pairs = dr.zeros(mi.UInt32, rows)
-        total = rows * cols_per_row
+        active_pairs = dr.zeros(mi.UInt32, count)
+        total = count * cols_per_row
         done = 0
         t0 = time.perf_counter()
-        for r0, cur_r, cur_k, i, k in self._tiles(rows, cols_per_row):
-            j, w, act = pairs(i, k)
-            value = self.element(i, j, act) * w
-            summed = dr.block_reduce(dr.ReduceOp.Add, value, cur_k, mode="symbolic") if cur_k > 1 else value
-            target = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
-            dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-            hits = dr.select(act, mi.UInt32(1), mi.UInt32(0))
-            hits = dr.block_reduce(dr.ReduceOp.Add, hits, cur_k, mode="symbolic") if cur_k > 1 else hits
-            dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hits, target)
-            dr.eval(out, active_pairs)
-            done += cur_r * cur_k
-            if self.progress is not None:
-                # dr.eval only queues the kernel: wait for it, so the bar shows finished work
-                dr.sync_thread()
-                self.progress(stage, done / total)
+        nr = min(count, max(MIN_TILE_ROWS, self.chunk // cols_per_row))
+        nk = min(cols_per_row, max(1, self.chunk // nr))
+        for r0 in range(0, count, nr):
+            cur_r = min(nr, count - r0)
+            local = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
+            target = local if order is None else dr.gather(mi.UInt32, order, local)
+            for k0 in range(0, cols_per_row, nk):
+                cur_k = min(nk, cols_per_row - k0)
+                lane = dr.arange(mi.UInt32, cur_r * cur_k)
+                k = lane // dr.opaque(mi.UInt32, cur_r)
+                pos = lane - k * dr.opaque(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
+                i = pos if order is None else dr.gather(mi.UInt32, order, pos)
+                j, w, act = pairs(i, k + dr.opaque(mi.UInt32, k0))
+                value = self.element(i, j, act) * w
+                hit = dr.select(act, mi.UInt32(1), mi.UInt32(0))
+                dr.eval(value, hit)
+                # row-major re-read of the slot-major tile: one block per row
+                lane = dr.arange(mi.UInt32, cur_r * cur_k)
+                row = lane // dr.opaque(mi.UInt32, cur_k)
+                src = (lane - row * dr.opaque(mi.UInt32, cur_k)) * dr.opaque(mi.UInt32, cur_r) + row
+                summed, hits = dr.gather(mi.Spectrum, value, src), dr.gather(mi.UInt32, hit, src)
+                if cur_k > 1:
+                    summed = dr.block_reduce(dr.ReduceOp.Add, summed, cur_k, mode="symbolic")
+                    hits = dr.block_reduce(dr.ReduceOp.Add, hits, cur_k, mode="symbolic")
+                dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
+                dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hits, local)
+                dr.eval(out, active_pairs)
+                del value, hit, summed, hits
+                done += cur_r * cur_k
+                if self.progress is not None:
+                    # dr.eval only queues the kernel: wait for it, so the bar shows finished work
+                    dr.sync_thread()
+                    self.progress(stage, done / total)
         dr.sync_thread()
         requested = int(np.sum(np.asarray(active_pairs, dtype=np.int64)))
         self.stats.add(stage, requested, time.perf_counter() - t0)

@@ -27,12 +27,16 @@ direct. Otherwise half of the budget is direct and half indirect. Particle paths
 until they have deposited at least the indirect half; if they deposited more, a uniform random subset
 of exactly that size is kept and re-weighted by deposited / kept, which keeps the estimate unbiased.
 Hence ``count == num_vpls`` exactly (fewer only when the scene's light paths deposit nothing).
+
+Order: the direct VPLs come first, then the indirect ones; :func:`spatially_ordered` sorts each part
+along a Morton curve (of positions, or of directions for DIRECTIONAL VPLs), so that consecutive
+columns of a row of A are shadow rays towards nearby targets, which Embree traces in coherent packets.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import drjit as dr
 import mitsuba as mi
@@ -99,6 +103,56 @@ class VPLs:
             "intensity": np.array(self.intensity).T.copy(),
             "depth": np.array(self.depth),
         }
+
+
+def take(vpls: VPLs, keep: np.ndarray, scale: np.ndarray | None = None) -> VPLs:
+    """The VPLs ``keep`` (indices, the direct ones first) with intensities multiplied by ``scale``."""
+    sel = mi.UInt32(keep.astype(np.uint32))
+    data = {}
+    for f in fields(VPLs):
+        if f.name in ("n_direct", "n_indirect", "light_paths", "stats"):
+            continue
+        x = getattr(vpls, f.name)
+        data[f.name] = dr.gather(type(x), x, sel)
+    if scale is not None:
+        data["intensity"] = data["intensity"] * mi.Float(scale.astype(np.float32))
+    dr.eval(*data.values())
+    n_direct = int(np.count_nonzero(keep < vpls.n_direct))
+    return VPLs(**data, n_direct=n_direct, n_indirect=len(keep) - n_direct,
+                light_paths=vpls.light_paths, stats=dict(vpls.stats))
+
+
+#: Bits per axis of the Morton code of :func:`spatially_ordered`.
+MORTON_BITS = 10
+
+
+def morton_codes(x: np.ndarray) -> np.ndarray:
+    """3D Morton codes of points ``x`` (k, 3) scaled to [0, 1]^3."""
+    q = np.clip((x * ((1 << MORTON_BITS) - 1)).astype(np.int64), 0, (1 << MORTON_BITS) - 1)
+    code = np.zeros(len(x), np.int64)
+    for b in range(MORTON_BITS):
+        for d in range(3):
+            code |= ((q[:, d] >> b) & 1) << (3 * b + d)
+    return code
+
+
+def spatially_ordered(vpls: VPLs) -> VPLs:
+    """The same VPLs, direct then indirect as before, each part sorted by kind and along a Morton curve
+    of positions in their bounding box (directions on the unit cube for DIRECTIONAL VPLs)."""
+    n = vpls.count
+    if n < 2:
+        return vpls
+    kind = np.asarray(vpls.kind).astype(np.int64)
+    p = np.asarray(vpls.p, np.float64).T
+    d = np.asarray(vpls.n, np.float64).T
+    is_dir = kind == VPLKind.DIRECTIONAL
+    pos = p[~is_dir] if (~is_dir).any() else np.zeros((1, 3))
+    lo, hi = pos.min(0), pos.max(0)
+    unit = np.where(is_dir[:, None], 0.5 * (d + 1.0), (p - lo) / np.maximum(hi - lo, 1e-30))
+    key = (kind << (3 * MORTON_BITS)) | morton_codes(np.nan_to_num(unit))
+    nd = vpls.n_direct
+    order = np.concatenate([np.argsort(key[:nd], kind="stable"), nd + np.argsort(key[nd:], kind="stable")])
+    return take(vpls, order)
 
 
 def split_budget(num_vpls: int, max_depth: int) -> tuple[int, int]:
@@ -454,7 +508,8 @@ def _concat(parts: list):
 
 def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int,
                   region: CameraRegion | None = None, aim_share: float = 0.0) -> VPLs:
-    """All n VPLs of a scene, deterministic for a given seed (direct first, then indirect).
+    """All n VPLs of a scene, deterministic for a given seed (direct first, then indirect, each part
+    :func:`spatially_ordered`).
 
     With a camera ``region`` and ``aim_share > 0``, particles from infinite emitters are aimed at it
     (:class:`Aim`); ``aim_share = 0`` emits them as Mitsuba's ``sample_ray`` does.
@@ -473,7 +528,7 @@ def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int,
         ind, paths = sample_indirect_vpls(scene, table, n_indirect, max_depth, seed, aim)
         if ind:
             parts.append(ind)
-    fields = {k: _concat([p[k] for p in parts]) for k in parts[0]}
-    dr.eval(*fields.values())
-    n_ind = dr.width(fields["kind"]) - n_direct
-    return VPLs(**fields, n_direct=n_direct, n_indirect=n_ind, light_paths=paths)
+    data = {k: _concat([p[k] for p in parts]) for k in parts[0]}
+    dr.eval(*data.values())
+    n_ind = dr.width(data["kind"]) - n_direct
+    return spatially_ordered(VPLs(**data, n_direct=n_direct, n_indirect=n_ind, light_paths=paths))

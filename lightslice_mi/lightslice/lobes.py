@@ -47,7 +47,7 @@ import numpy as np
 
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
-from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.kernel import TransportMatrix, coherent_order
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.errors import LightsliceError
 
@@ -334,18 +334,13 @@ def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UIn
     if len(gids) == 0 or per == 0:
         return 0
     S = s * K
-    rows = max(1, CHUNK // per)
-    gid_d = mi.UInt32(gids.astype(np.uint32))
-    count = dr.zeros(mi.UInt32, len(gids))  # requested pairs per glossy gather point
-    t0 = time.perf_counter()
-    for g0 in range(0, len(gids), rows):
-        cur = min(rows, len(gids) - g0)
-        lane = dr.arange(mi.UInt32, cur * per)
-        g = lane // dr.opaque(mi.UInt32, per)
-        rem = lane - g * dr.opaque(mi.UInt32, per)
-        kk = rem // dr.opaque(mi.UInt32, K - 1)
-        q = rem - kk * dr.opaque(mi.UInt32, K - 1) + 1
-        i = dr.gather(mi.UInt32, gid_d, g + dr.opaque(mi.UInt32, g0))
+    sl_np = np.asarray(slice_id)
+    order = coherent_order(s, sl_np[gids], None)
+    order = dr.gather(mi.UInt32, mi.UInt32(gids.astype(np.uint32)), order)
+
+    def pairs(i: mi.UInt32, lane: mi.UInt32):
+        kk = lane // dr.opaque(mi.UInt32, K - 1)
+        q = lane - kk * dr.opaque(mi.UInt32, K - 1) + 1
         sl = dr.gather(mi.UInt32, slice_id, i)
         ok = sl != invalid_slice
         t = i % dr.opaque(mi.UInt32, s)
@@ -356,15 +351,8 @@ def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UIn
         ok &= w > 0
         if exclude is not None:
             ok &= ~exclude(i, j, ok)
-        value = A.element(i, j, ok) * w
-        summed = dr.block_reduce(dr.ReduceOp.Add, value, per, mode="symbolic") if per > 1 else value
-        target = dr.gather(mi.UInt32, gid_d, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))
-        dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-        hits = dr.select(ok, mi.UInt32(1), mi.UInt32(0))
-        hits = dr.block_reduce(dr.ReduceOp.Add, hits, per, mode="symbolic") if per > 1 else hits
-        dr.scatter_reduce(dr.ReduceOp.Add, count, hits, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, g0))
-        dr.eval(out, count)
-    dr.sync_thread()
-    done = int(np.sum(np.asarray(count, dtype=np.int64)))
-    A.stats.add(stage, done, time.perf_counter() - t0)
-    return done
+        return j, w, ok
+
+    before = A.stats.by_stage.get(stage, (0, 0.0))[0]
+    A.accumulate(per, pairs, stage=stage, out=out, order=order)
+    return A.stats.by_stage[stage][0] - before

@@ -19,7 +19,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.kernel import TransportMatrix, coherent_order
 from lightslice_mi.core.stats import timed
 from lightslice_mi.lightslice.clustering import initial_clusters
 from lightslice_mi.lightslice.lobes import (
@@ -190,8 +190,10 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
             ok &= ~in_vc(i, j, ok)
         return j, w, ok & (w > 0)
 
+    sl_np = np.asarray(slice_id)
+    order = coherent_order(s, sl_np, sl_np != INVALID_SLICE)
     with timed(times, "reconstruction"):
-        estimate = A.accumulate(c_max, pairs, stage="reconstruction") if c_max > 0 \
+        estimate = A.accumulate(c_max, pairs, stage="reconstruction", order=order) if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
     lobe_pairs = 0
     if cones is not None:
