@@ -1,7 +1,7 @@
 """LightSlice at the resolutions users render (issue 13): time per stage, peak memory, rays, error.
 
     python -m benchmarks.scale [--sizes everyday paper large] [--scenes sponza/sunsky.xml ...]
-                               [--reference-pixels 4096]
+                               [--reference-pixels 4096] [--crop-spp 4096]
 
 Sizes: everyday = 1280x720, 4 spp, 300k VPLs; paper = 1280x720, 9 spp, 500k VPLs; large = 1920x1080,
 4 spp, 1M VPLs (max_depth 8, seed 0, LightSlice at its defaults). Every render runs in a process of
@@ -11,7 +11,8 @@ per pixel, slices and gather points per slice, the ray-tracing share (the stages
 total, and the raw estimate: shadow rays at the raw ``scene.ray_test`` rate, measured on the same scene
 and VPL count with :func:`benchmarks.throughput.raw_ray_test`, over the total), the error against the
 exact VPL sums on ~N pixels with its 95 % interval (:mod:`lightslice_mi.core.reference`), and the
-brute-force ``vpl`` time extrapolated from the rate of those exact sums. Writes
+brute-force ``vpl`` time extrapolated from the rate of those exact sums, and the error against four
+64x64 crops of Mitsuba's ``path`` at ``--crop-spp`` (:mod:`lightslice_mi.io.crops`). Writes
 ``results/scale.md`` / ``.json`` / ``.png`` (``scale_<sizes>.*`` for sizes other than everyday).
 """
 
@@ -45,6 +46,8 @@ SIZES = {
 }
 SCENES = ["sponza/sunsky.xml", "veach-ajar/scene.xml", "staircase2/scene.xml", "sponza/envmap.xml"]
 RAW_ROWS = 512
+#: Ground truth: ``path`` on default_crops (four 64x64) at this many samples per pixel.
+CROP_SPP = 4096
 
 
 def render(scene: str, size: dict, pixels: int, out: Path) -> dict:
@@ -84,6 +87,26 @@ def raw_rate(scene: str, num_vpls: int) -> float:
     return rays / secs
 
 
+def crop_errors(scene: str, size: dict, image_path: Path, spp: int) -> dict:
+    """The render against converged ``path`` crops: per crop the average relative error, the ratio of
+    the means (the bias, far less noisy than per-pixel errors) and the crop's own noise."""
+    from lightslice_mi.io import crops
+    from lightslice_mi.io.exr import read_exr
+    from lightslice_mi.scene import load_scene
+
+    w, h = size["resolution"]
+    image = read_exr(image_path)[..., :3]
+    sc = load_scene(shared_scenes() / scene, resolution=(w, h), spp=size["spp"],
+                    params={"max_depth": 8, "integrator": "path"})
+    out, t0 = [], time.perf_counter()
+    for crop in crops.default_crops(w, h):
+        ref = crops.ground_truth(sc, crop, spp)
+        out.append({"crop": [crop.x, crop.y, crop.w, crop.h], "error": crops.crop_error(image, ref),
+                    "mean_ratio": float(crop.of(image).mean() / max(ref.image.mean(), 1e-30)),
+                    "noise": ref.noise})
+    return {"crops": out, "spp": spp, "seconds": time.perf_counter() - t0}
+
+
 def summarise(scene: str, size_name: str, size: dict, rec: dict, rate: float) -> dict:
     row = {"scene": scene, "size": size_name, "resolution": "x".join(map(str, size["resolution"])),
            "spp": size["spp"], "vpls": size["vpls"]}
@@ -106,7 +129,16 @@ def summarise(scene: str, size_name: str, size: dict, rec: dict, rate: float) ->
             "error": ref.get("avg_rel_error"), "error_ci": ref.get("avg_rel_error_ci"),
             "l2": ref.get("l2_error"), "reference_pixels": ref.get("pixels"),
             "reference_seconds": ref.get("seconds"), "vpl_seconds_est": m * size["vpls"] / vpl_rate,
-            "times": t}
+            "times": t, "ground_truth": rec.get("ground_truth")}
+
+
+def crop_columns(gt: dict | None) -> dict:
+    if not gt:
+        return {}
+    c = gt["crops"]
+    return {"crop_err": " / ".join(f"{100 * x['error']:.1f}" for x in c),
+            "crop_ratio": " / ".join(f"{x['mean_ratio']:.3f}" for x in c),
+            "crop_noise": " / ".join(f"{100 * x['noise']:.1f}" for x in c)}
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -140,6 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sizes", nargs="*", default=["everyday"], choices=list(SIZES))
     ap.add_argument("--scenes", nargs="*", default=SCENES)
     ap.add_argument("--reference-pixels", type=int, default=4096)
+    ap.add_argument("--crop-spp", type=int, default=CROP_SPP,
+                    help="path spp of the ground-truth crops (0: none)")
     args = ap.parse_args(argv)
     set_quiet(True)
     rows, rates = [], {}
@@ -153,6 +187,8 @@ def main(argv: list[str] | None = None) -> None:
                 if key not in rates:
                     rates[key] = raw_rate(scene, size["vpls"])
                 rec = render(scene, size, args.reference_pixels, Path(tmp) / "out.exr")
+                if "failed" not in rec and args.crop_spp > 0:
+                    rec["ground_truth"] = crop_errors(scene, size, Path(tmp) / "out.exr", args.crop_spp)
                 row = summarise(scene, size_name, size, rec, rates[key])
                 rows.append(row)
                 msg = row.get("failed") or (f"{row['seconds']:.0f} s, peak {row['peak_rss_gib']:.1f} GiB, "
@@ -165,11 +201,15 @@ def main(argv: list[str] | None = None) -> None:
                           "ci": "{:.2f}-{:.2f}".format(*(100 * np.array(r["error_ci"]))) if r.get("error_ci")
                           else "", "raw_rate_m": r.get("raw_rate", 0) / 1e6,
                           "rec_rate_m": r.get("reconstruction_rate", 0) / 1e6,
+                          **crop_columns(r.get("ground_truth")),
                           "stage_times": " / ".join(f"{r['times'].get(s, 0):.0f}" for s in
                                                     ("vpl_importance", "slice_sampling", "refinement",
                                                      "reconstruction")) if "times" in r else ""}
                          for r in rows]
                 md = ("LightSlice at its defaults, max_depth 8, seed 0; each render in its own process. "
+                      f"Crops: four 64x64 windows against Mitsuba's `path` at {args.crop_spp} spp (average "
+                      "relative error per crop, the ratio of the crop means, and the path crop's own noise "
+                      "from two halves; the render's own 4-spp pixel noise is part of the error). "
                       "Error: average relative error against the exact VPL sums on the reference pixels "
                       "(95 % bootstrap interval). Stages: VPL importance / slice sampling / refinement / "
                       "reconstruction seconds. Tracing: the stages' kernel share of the time; raw: shadow "
@@ -185,6 +225,8 @@ def main(argv: list[str] | None = None) -> None:
                                        ("error_pct", "error %"), ("ci", "95 % interval"),
                                        ("reference_pixels", "ref. pixels"),
                                        ("vpl_seconds_est", "vpl est. (s)"),
+                                       ("crop_err", "crops: error %"), ("crop_ratio", "crops: mean ratio"),
+                                       ("crop_noise", "crops: own noise %"),
                                        ("failed", "failed")])
                 md += f"\nTotal {data['minutes']:.1f} min.\n"
                 write_results(name, data, md)

@@ -49,7 +49,6 @@ from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix, coherent_order
 from lightslice_mi.core.vpl import VPLKind
-from lightslice_mi.errors import LightsliceError
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
 LOBE_ANGLES = (0.02, 0.04, 0.06, 0.09, 0.13)
@@ -64,6 +63,8 @@ SMOOTH_ANGLE = 0.6
 NO_CONE = 2.0
 #: Lanes per chunk of gather point x candidate tests.
 CHUNK = 1 << 22
+#: Most tests in one group of :func:`cone_pairs` (lane offsets stay below 2^32).
+GROUP_TESTS = 1 << 31
 
 
 @dataclass
@@ -251,30 +252,35 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: n
         return
     ncand = (start[gslice + 1] - start[gslice]).astype(np.int64)
     off = np.concatenate([[0], np.cumsum(ncand)])
-    total = int(off[-1])
-    if total >= 2**32:
-        raise LightsliceError(f"lobes: {total} cone tests exceed 32-bit indexing; use fewer VPLs or "
-                              "lobes=false")
-    off_d = mi.UInt32(off.astype(np.uint32))
-    gid_d = mi.UInt32(gids.astype(np.uint32))
-    cstart_d = mi.UInt32(start[gslice].astype(np.uint32))
+    # gather points in groups of fewer than GROUP_TESTS tests, so that lane indices fit 32 bits
+    bounds = [0]
+    while bounds[-1] < len(gids):
+        nxt = int(np.searchsorted(off, off[bounds[-1]] + GROUP_TESTS, side="right")) - 1
+        bounds.append(min(len(gids), max(nxt, bounds[-1] + 1)))
     cand_d = mi.UInt32(cand)
-    last = len(gids) - 1
-    for l0 in range(0, total, CHUNK):
-        lane = dr.arange(mi.UInt32, min(CHUNK, total - l0)) + dr.opaque(mi.UInt32, l0)
-        g = mi.UInt32(dr.binary_search(
-            0, last, lambda k, lane=lane: dr.gather(mi.UInt32, off_d, k + 1) <= lane))
-        c = lane - dr.gather(mi.UInt32, off_d, g)
-        j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
-        i = dr.gather(mi.UInt32, gid_d, g)
-        hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
-        dr.schedule(hit, g, i, j)
-        idx = dr.compress(hit)
-        if dr.width(idx) == 0:
-            continue
-        g, i, j = (dr.gather(mi.UInt32, v, idx) for v in (g, i, j))
-        dr.eval(g, i, j)
-        yield g, i, j
+    for g0, g1 in zip(bounds[:-1], bounds[1:], strict=True):
+        local = off[g0:g1 + 1] - off[g0]
+        total = int(local[-1])
+        off_d = mi.UInt32(local.astype(np.uint32))
+        gid_d = mi.UInt32(gids[g0:g1].astype(np.uint32))
+        cstart_d = mi.UInt32(start[gslice[g0:g1]].astype(np.uint32))
+        last = g1 - g0 - 1
+        for l0 in range(0, total, CHUNK):
+            lane = dr.arange(mi.UInt32, min(CHUNK, total - l0)) + dr.opaque(mi.UInt32, l0)
+            g = mi.UInt32(dr.binary_search(
+                0, last, lambda k, lane=lane, off_d=off_d: dr.gather(mi.UInt32, off_d, k + 1) <= lane))
+            c = lane - dr.gather(mi.UInt32, off_d, g)
+            j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
+            i = dr.gather(mi.UInt32, gid_d, g)
+            hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
+            dr.schedule(hit, g, i, j)
+            idx = dr.compress(hit)
+            if dr.width(idx) == 0:
+                continue
+            g, i, j = (dr.gather(mi.UInt32, v, idx) for v in (g, i, j))
+            g = g + dr.opaque(mi.UInt32, g0)
+            dr.eval(g, i, j)
+            yield g, i, j
 
 
 def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start: np.ndarray,
