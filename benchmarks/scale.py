@@ -44,6 +44,13 @@ SIZES = {
     "paper": {"resolution": (1280, 720), "spp": 9, "vpls": 500_000},
     "large": {"resolution": (1920, 1080), "spp": 4, "vpls": 1_000_000},
 }
+#: Scaling series on SERIES_SCENE: gather points at 4 spp and 300k VPLs; VPLs at 1280x720, 4 spp.
+SERIES = {
+    "gather_points": [{"resolution": r, "spp": 4, "vpls": 300_000}
+                      for r in ((320, 180), (640, 360), (1280, 720), (1920, 1080))],
+    "vpls": [{"resolution": (1280, 720), "spp": 4, "vpls": v} for v in (30_000, 100_000, 300_000, 1_000_000)],
+}
+SERIES_SCENE = "sponza/sunsky.xml"
 SCENES = ["sponza/sunsky.xml", "veach-ajar/scene.xml", "staircase2/scene.xml", "sponza/envmap.xml"]
 RAW_ROWS = 512
 #: Ground truth: ``path`` on default_crops (four 64x64) at this many samples per pixel.
@@ -54,8 +61,9 @@ def render(scene: str, size: dict, pixels: int, out: Path) -> dict:
     """One CLI render in its own process; its JSON record plus wall time and peak RSS."""
     w, h = size["resolution"]
     cmd = [sys.executable, "-m", "lightslice_mi", "render", str(shared_scenes() / scene), "-r", f"{w}x{h}",
-           "--spp", str(size["spp"]), "-D", f"num_vpls={size['vpls']}", "--reference-pixels", str(pixels),
-           "-q", "-o", str(out)]
+           "--spp", str(size["spp"]), "-D", f"num_vpls={size['vpls']}", "-q", "-o", str(out)]
+    if pixels > 0:
+        cmd += ["--reference-pixels", str(pixels)]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -141,6 +149,44 @@ def crop_columns(gt: dict | None) -> dict:
             "crop_noise": " / ".join(f"{100 * x['noise']:.1f}" for x in c)}
 
 
+SERIES_COLUMNS = [("series", "series"), ("resolution", "pixels"), ("spp", "spp"), ("vpls", "VPLs"),
+                  ("gather_points", "gather points"), ("slices", "slices"), ("seconds", "time (s)"),
+                  ("us_per_gp", "us per gather point"), ("refinement", "refinement (s)"),
+                  ("reconstruction", "reconstruction (s)"), ("rays_per_pixel", "rays/pixel"),
+                  ("peak_rss_gib", "peak RSS (GiB)"), ("failed", "failed")]
+
+
+def series() -> None:
+    """Time, peak memory and time per gather point along the two scaling series."""
+    rows, done, t_start = [], {}, time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, sizes in SERIES.items():
+            for size in sizes:
+                key = (size["resolution"], size["spp"], size["vpls"])
+                if key not in done:  # the series share their 1280x720, 300k render
+                    done[key] = render(SERIES_SCENE, size, 0, Path(tmp) / "out.exr")
+                rec = done[key]
+                row = {"series": name, "resolution": "x".join(map(str, size["resolution"])),
+                       "spp": size["spp"], "vpls": size["vpls"]}
+                if "failed" in rec:
+                    row["failed"] = rec["failed"]
+                else:
+                    t = rec["times"]
+                    row.update(seconds=t["total"], peak_rss_gib=rec["peak_rss_gib"],
+                               gather_points=rec["gather_points"], slices=rec.get("slices"),
+                               us_per_gp=1e6 * t["total"] / rec["gather_points"],
+                               reconstruction=t.get("reconstruction"), refinement=t.get("refinement"),
+                               rays_per_pixel=rec["rays_per_pixel"], times=t)
+                rows.append(row)
+                print(name, row["resolution"], row["vpls"], row.get("failed") or f"{row['seconds']:.0f} s",
+                      flush=True)
+                md = (f"LightSlice at its defaults on `{SERIES_SCENE}`, max_depth 8, seed 0, each render "
+                      "in its own process (no reference).\n\n" + md_table(rows, SERIES_COLUMNS)
+                      + f"\nTotal {(time.perf_counter() - t_start) / 60:.1f} min.\n")
+                write_results("scale_series", {"rows": rows}, md)
+    print(md)
+
+
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -174,8 +220,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--reference-pixels", type=int, default=4096)
     ap.add_argument("--crop-spp", type=int, default=CROP_SPP,
                     help="path spp of the ground-truth crops (0: none)")
+    ap.add_argument("--series", action="store_true",
+                    help=f"the two scaling series on {SERIES_SCENE} (no references), results/scale_series.*")
     args = ap.parse_args(argv)
     set_quiet(True)
+    if args.series:
+        return series()
     rows, rates = [], {}
     name = "scale" if args.sizes == ["everyday"] else "scale_" + "_".join(args.sizes)
     t_start = time.perf_counter()

@@ -1,11 +1,18 @@
 """Raw ``scene.ray_test`` throughput against the ``vpl`` integrator's matrix-element throughput.
 
     python -m benchmarks.throughput [--quick]
+    python -m benchmarks.throughput --stages [--resolution 640x360] [--spp 4] [--vpls 300000]
 
 For each scene the same gather points and VPLs are used twice: once tracing only the shadow ray of
 every (gather point, VPL) pair (``ray_test``, the physical limit), once evaluating the full matrix
 element A(i, j) (gathers, both BSDFs, emission, clamped geometry, shadow ray) through the ``vpl``
 integrator's chunked kernel. The ratio is the share of raw ray throughput the integrator achieves.
+
+``--stages`` does the same for LightSlice's own shadow-ray stages after a render at its defaults: the
+reconstruction's pairs (each gather point and its slice's representatives) through the element kernel
+and as bare shadow rays (``accumulate(..., raw=True)``), once in the coherent row order the integrator
+uses and once in image order; and slice sampling's full rows (``rows_tensor``) against bare rays on the
+same rows. Writes ``results/throughput_stages.md`` / ``.json``.
 """
 
 from __future__ import annotations
@@ -96,10 +103,81 @@ def measure(rel: str, res: tuple[int, int], spp: int, num_vpls: int, repeats: in
             "ratio": kern / raw}
 
 
+def _timed(fn) -> float:
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    fn()
+    dr.sync_thread()
+    return time.perf_counter() - t0
+
+
+def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int) -> list[dict]:
+    """Element and raw shadow-ray rates of LightSlice's reconstruction and slice sampling (see above)."""
+    from lightslice_mi.lightslice.lobes import glossy_without_cone
+    from lightslice_mi.lightslice.pipeline import reconstruction_pairs
+
+    scene = load_scene(shared_scenes() / rel, resolution=res, spp=spp, params={"max_depth": 8})
+    integ = mi.load_dict({"type": "lightslice", "num_vpls": num_vpls, "max_depth": 8})
+    integ.render(scene, seed=0, spp=spp)
+    last, gp = integ.last_result, integ.last_gather
+    A = TransportMatrix(scene, gp, integ.last_vpls, integ.clamp, integ.max_depth)
+    cones = last.lobes.cones if last.lobes is not None else None
+    glossy = glossy_without_cone(gp, cones)
+    K = integ.glossy_samples if len(glossy) else 1
+    pairs, order = reconstruction_pairs(A, last.slices, last.clusters, glossy, K, last.lobes)
+    c_max = last.clusters.c_max
+    base = {"scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": A.n}
+    out = []
+    for name, rows in (("coherent (slice, sample) order", order), ("image order", None)):
+        secs = {}
+        few = min(1024, dr.width(order))
+        for raw in (False, True):  # compile first, on a few rows
+            head = None if rows is None else dr.gather(mi.UInt32, rows, dr.arange(mi.UInt32, few))
+            A.accumulate(c_max, pairs, rows=few if rows is None else None, raw=raw, order=head)
+        for raw in (False, True):
+            A.stats = type(A.stats)()
+            secs[raw] = _timed(lambda raw=raw, rows=rows: A.accumulate(c_max, pairs, order=rows, raw=raw))
+        n = A.stats.elements
+        out.append({**base, "stage": "reconstruction", "order": name, "pairs": n,
+                    "element_M_s": n / secs[False] / 1e6, "raw_M_s": n / secs[True] / 1e6,
+                    "ratio": secs[True] / secs[False]})
+    reps = last.reduced.reps
+    n_el = dr.width(reps) * A.n
+    A.rows_tensor(dr.gather(mi.UInt32, reps, dr.arange(mi.UInt32, 2)))
+    raw_ray_test(A, np.asarray(reps)[:2])
+    t_el = _timed(lambda: A.rows_tensor(reps))
+    _, t_raw = raw_ray_test(A, np.asarray(reps))
+    out.append({**base, "stage": "slice sampling", "order": "row by row, VPLs on a Morton curve",
+                "pairs": n_el, "element_M_s": n_el / t_el / 1e6, "raw_M_s": n_el / t_raw / 1e6,
+                "ratio": t_raw / t_el})
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CI smoke run)")
+    ap.add_argument("--stages", action="store_true", help="LightSlice's stages (see the docstring)")
+    ap.add_argument("--resolution", default="640x360")
+    ap.add_argument("--spp", type=int, default=4)
+    ap.add_argument("--vpls", type=int, default=300_000)
+    ap.add_argument("--scenes", nargs="*", default=["sponza/sunsky.xml", "veach-ajar/scene.xml"])
     args = ap.parse_args(argv)
+    if args.stages:
+        from lightslice_mi.progress import set_quiet
+
+        set_quiet(True)
+        res = tuple(int(v) for v in args.resolution.split("x"))
+        rows = [r for rel in args.scenes for r in stage_rates(rel, res, args.spp, args.vpls)]
+        cols = [("scene", "scene"), ("resolution", "resolution"), ("spp", "spp"), ("vpls", "VPLs"),
+                ("stage", "stage"), ("order", "row order"), ("pairs", "pairs"),
+                ("element_M_s", "element kernel (M/s)"), ("raw_M_s", "bare shadow rays (M/s)"),
+                ("ratio", "element / raw rate")]
+        table = md_table(rows, cols)
+        print(table)
+        write_results("throughput_stages", {"rows": rows},
+                      "# LightSlice's shadow-ray stages: element kernel vs bare rays on the same pairs\n\n"
+                      + table)
+        return
     res, spp, nv, reps = ((32, 18), 1, 2000, 1) if args.quick else ((128, 72), 2, 20000, 3)
     rows = [measure(rel, res, spp, nv, reps) for rel in SCENES]
     cols = [("scene", "scene"), ("resolution", "resolution"), ("spp", "spp"), ("vpls", "VPLs"),

@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
@@ -75,6 +76,18 @@ def coherent_order(spp: int, group: np.ndarray | None = None, keep: np.ndarray |
     if keep is not None:
         idx, key = idx[keep], key[keep]
     return mi.UInt32(idx[np.argsort(key, kind="stable")].astype(np.uint32))
+
+
+class Tile(NamedTuple):
+    """A tile of (row, slot) lanes of :meth:`TransportMatrix.accumulate`."""
+
+    rows: mi.UInt32  # positions (in the row order) of the tile's rows
+    pos: mi.UInt32  # each lane's row position
+    i: mi.UInt32  # each lane's row (gather point)
+    k: mi.UInt32  # each lane's slot
+    cols: int  # slots per row in this tile
+    src: mi.UInt32 | None  # slot-major tiles: the lane of each row-major position
+    end: int  # rows done after this tile
 
 
 class TransportMatrix:
@@ -166,9 +179,26 @@ class TransportMatrix:
         value = beta * f * emit * geom
         active &= dr.any(value > 0.0)
         if visibility:
-            ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
-            active &= ~self.scene.ray_test(ray, active)
+            active &= self._unoccluded(it, p, w, is_dir, active)
         return dr.select(active, value, 0.0)
+
+    def _unoccluded(self, it: mi.SurfaceInteraction3f, p: mi.Point3f, w: mi.Vector3f, is_dir: mi.Bool,
+                    active: mi.Bool) -> mi.Bool:
+        """V(i, j): the shadow ray from ``it`` to the VPL at ``p`` (along ``w`` if directional)."""
+        ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
+        return ~self.scene.ray_test(ray, active)
+
+    def shadow_ray_only(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True) -> mi.Spectrum:
+        """V(i, j) alone, as 1 or 0, with only the gathers the ray needs: the raw ray cost of the pairs
+        (i, j), what :meth:`element` is measured against (``accumulate(..., raw=True)``)."""
+        it = dr.zeros(mi.SurfaceInteraction3f)
+        it.p = dr.gather(mi.Point3f, self.gp.si.p, i, active)
+        it.n = dr.gather(mi.Normal3f, self.gp.si.n, i, active)
+        p = dr.gather(mi.Point3f, self.vpls.p, j, active)
+        w = dr.gather(mi.Vector3f, self.vpls.n, j, active)
+        is_dir = dr.gather(mi.UInt32, self.vpls.kind, j, active) == VPLKind.DIRECTIONAL
+        visible = mi.Bool(active) & self._unoccluded(it, p, w, is_dir, active)
+        return mi.Spectrum(dr.select(visible, 1.0, 0.0))
 
     def _gather_bsdf(self, i: mi.UInt32, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
         """f_i(w_o, w) |cos| at gather point i: closed form where Lambertian, else the BSDF call."""
@@ -205,20 +235,23 @@ class TransportMatrix:
     # ------------------------------------------------------------------------------------------
     def accumulate(self, cols_per_row: int, pairs: PairFn, rows: int | None = None,
                    stage: str = "elements", out: mi.Spectrum | None = None,
-                   order: mi.UInt32 | None = None) -> mi.Spectrum:
+                   order: mi.UInt32 | None = None, raw: bool = False, slot_major: bool = True) -> mi.Spectrum:
         """sum_k w(i, k) A(i, j(i, k)) for every row i < ``rows`` (or every row listed in ``order``),
         k < ``cols_per_row``.
 
         ``pairs(i, k) -> (j, w, active)`` maps (row, slot) index arrays to the column, a weight and a
         mask: e.g. k itself for the brute-force row sum, or a slice's k-th cluster representative.
 
-        Lanes are slot-major: consecutive lanes are consecutive rows of ``order`` at the same slot k.
-        When neighbouring rows share their k-th column (the gather points of one slice and sample,
-        sorted together by :func:`coherent_order`), a SIMD packet's shadow rays leave from nearby
-        points towards the same VPL, which Embree traces several times faster than a packet of
-        unrelated rays. Each tile is evaluated into a buffer, then summed per row in a fixed order by
-        a second kernel, so the result does not depend on thread timing. Tiles hold at most
-        ``self.chunk`` elements; offsets are opaque so every tile reuses one compiled kernel.
+        Lanes are slot-major by default: consecutive lanes are consecutive rows of ``order`` at the same
+        slot k. When neighbouring rows share their k-th column (the gather points of one slice and
+        sample, sorted together by :func:`coherent_order`), a SIMD packet's shadow rays leave from
+        nearby points towards the same VPL, which Embree traces several times faster than a packet of
+        unrelated rays; each tile is then evaluated into a buffer and summed per row in a fixed order
+        by a second kernel, so the result does not depend on thread timing. ``slot_major=False`` puts a
+        row's slots in consecutive lanes instead: better where the rows are scattered (a pixel subset)
+        and the slots are columns along the VPLs' Morton curve. Tiles hold at most ``self.chunk``
+        elements; offsets are opaque so every tile reuses one compiled kernel. ``raw=True`` traces only
+        the shadow rays of the same pairs (:meth:`shadow_ray_only`).
         """
         rows = self.m if rows is None else rows
         out = dr.zeros(mi.Spectrum, rows) if out is None else out
@@ -229,52 +262,70 @@ class TransportMatrix:
         total = count * cols_per_row
         done = 0
         t0 = time.perf_counter()
-        nr = min(count, max(MIN_TILE_ROWS, self.chunk // cols_per_row))
-        nk = min(cols_per_row, max(1, self.chunk // nr))
-        for r0 in range(0, count, nr):
-            cur_r = min(nr, count - r0)
-            local = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
-            target = local if order is None else dr.gather(mi.UInt32, order, local)
-            for k0 in range(0, cols_per_row, nk):
-                cur_k = min(nk, cols_per_row - k0)
-                lane = dr.arange(mi.UInt32, cur_r * cur_k)
-                k = lane // dr.opaque(mi.UInt32, cur_r)
-                pos = lane - k * dr.opaque(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
-                i = pos if order is None else dr.gather(mi.UInt32, order, pos)
-                j, w, act = pairs(i, k + dr.opaque(mi.UInt32, k0))
-                value = self.element(i, j, act) * w
-                hit = dr.select(act, mi.UInt32(1), mi.UInt32(0))
+        for tile in self._lane_tiles(count, cols_per_row, order, slot_major):
+            i, cur_k = tile.i, tile.cols
+            j, w, act = pairs(i, tile.k)
+            value = self.shadow_ray_only(i, j, act) if raw else self.element(i, j, act) * w
+            hit = dr.select(act, mi.UInt32(1), mi.UInt32(0))
+            if tile.src is not None:  # row-major re-read of the slot-major tile: one block per row
                 dr.eval(value, hit)
-                # row-major re-read of the slot-major tile: one block per row
-                lane = dr.arange(mi.UInt32, cur_r * cur_k)
-                row = lane // dr.opaque(mi.UInt32, cur_k)
-                src = (lane - row * dr.opaque(mi.UInt32, cur_k)) * dr.opaque(mi.UInt32, cur_r) + row
-                summed, hits = dr.gather(mi.Spectrum, value, src), dr.gather(mi.UInt32, hit, src)
-                if cur_k > 1:
-                    summed = dr.block_reduce(dr.ReduceOp.Add, summed, cur_k, mode="symbolic")
-                    hits = dr.block_reduce(dr.ReduceOp.Add, hits, cur_k, mode="symbolic")
-                dr.scatter_reduce(dr.ReduceOp.Add, out, summed, target)
-                dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hits, local)
-                dr.eval(out, active_pairs)
-                del value, hit, summed, hits
-                done += cur_r * cur_k
-                if self.progress is not None:
-                    # dr.eval only queues the kernel: wait for it, so the bar shows finished work
-                    dr.sync_thread()
-                    self.progress(stage, done / total)
+                value, hit = dr.gather(mi.Spectrum, value, tile.src), dr.gather(mi.UInt32, hit, tile.src)
+            if cur_k > 1:
+                value = dr.block_reduce(dr.ReduceOp.Add, value, cur_k, mode="symbolic")
+                hit = dr.block_reduce(dr.ReduceOp.Add, hit, cur_k, mode="symbolic")
+            target = tile.rows if order is None else dr.gather(mi.UInt32, order, tile.rows)
+            dr.scatter_reduce(dr.ReduceOp.Add, out, value, target)
+            dr.scatter_reduce(dr.ReduceOp.Add, active_pairs, hit, tile.rows)
+            dr.eval(out, active_pairs)
+            del value, hit
+            done += dr.width(tile.rows) * cur_k
+            if self.progress is not None:
+                # dr.eval only queues the kernel: wait for it, so the bar shows finished work
+                dr.sync_thread()
+                self.progress(stage, done / total)
         dr.sync_thread()
         requested = int(np.sum(np.asarray(active_pairs, dtype=np.int64)))
         self.stats.add(stage, requested, time.perf_counter() - t0)
         return out
 
-    def row_sums(self, stage: str = "brute_force") -> mi.Spectrum:
-        """Exact I(i) = sum_j A(i, j) for all rows (the reference)."""
+    def _lane_tiles(self, count: int, cols: int, order: mi.UInt32 | None, slot_major: bool):
+        """Tiles of at most ``chunk`` (row, slot) lanes for :meth:`accumulate`.
+
+        Yields :class:`Tile` records (opaque offsets: every tile reuses one compiled kernel).
+        """
+        if slot_major:
+            nr = min(count, max(MIN_TILE_ROWS, self.chunk // cols))
+            nk = min(cols, max(1, self.chunk // nr))
+        else:
+            nk = min(cols, self.chunk)
+            nr = max(1, min(count, self.chunk // nk))
+        for r0 in range(0, count, nr):
+            cur_r = min(nr, count - r0)
+            local = dr.arange(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
+            for k0 in range(0, cols, nk):
+                cur_k = min(nk, cols - k0)
+                lane = dr.arange(mi.UInt32, cur_r * cur_k)
+                if slot_major:
+                    k = lane // dr.opaque(mi.UInt32, cur_r)
+                    pos = lane - k * dr.opaque(mi.UInt32, cur_r) + dr.opaque(mi.UInt32, r0)
+                    row = lane // dr.opaque(mi.UInt32, cur_k)
+                    src = (lane - row * dr.opaque(mi.UInt32, cur_k)) * dr.opaque(mi.UInt32, cur_r) + row
+                else:
+                    row = lane // dr.opaque(mi.UInt32, cur_k)
+                    k = lane - row * dr.opaque(mi.UInt32, cur_k)
+                    pos, src = row + dr.opaque(mi.UInt32, r0), None
+                i = pos if order is None else dr.gather(mi.UInt32, order, pos)
+                yield Tile(local, pos, i, k + dr.opaque(mi.UInt32, k0), cur_k, src, r0 + cur_r)
+
+    def row_sums(self, stage: str = "brute_force", slot_major: bool = True) -> mi.Spectrum:
+        """Exact I(i) = sum_j A(i, j) for all rows (the reference); ``slot_major=False`` where the rows
+        are scattered over the image (see :meth:`accumulate`)."""
         n = self.n
 
         def pairs(i, k):
             return k, mi.Float(1.0), k < n
 
-        return self.accumulate(n, pairs, stage=stage)
+        return self.accumulate(n, pairs, stage=stage, slot_major=slot_major)
 
     def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows") -> mi.TensorXf:
         """Full rows A(row_idx, :) as a device tensor of shape (r, n, C), C = 3 (RGB) or 1 (mono).
@@ -309,8 +360,10 @@ class TransportMatrix:
     def column_sums(self, row_idx: mi.UInt32, stage: str) -> np.ndarray:
         """Per column j, sum over rows i in ``row_idx`` of the luminance of A(i, j) (float64, (n,)).
 
-        Tiles are column-major and each column's rows are summed by one ``block_reduce``, so the sum
-        has a fixed order (atomic float adds from many threads would not be deterministic).
+        Lanes are row-major (a row's consecutive columns: VPLs along a Morton curve, coherent rays
+        from one point); each tile is evaluated, then re-read column by column and summed by one
+        ``block_reduce`` per column, so the sum has a fixed order (atomic float adds from many
+        threads would not be deterministic).
         """
         r, n = dr.width(row_idx), self.n
         sums = dr.zeros(mi.Float, n)
@@ -321,42 +374,30 @@ class TransportMatrix:
         for k0 in range(0, n, nk):
             cur_k = min(nk, n - k0)
             idx = dr.arange(mi.UInt32, cur_k * r)
-            local_j = idx // dr.opaque(mi.UInt32, r)
-            i = dr.gather(mi.UInt32, row_idx, idx - local_j * dr.opaque(mi.UInt32, r))
-            value = luminance(self.element(i, local_j + dr.opaque(mi.UInt32, k0), True))
-            summed = dr.block_reduce(dr.ReduceOp.Add, value, r, mode="symbolic") if r > 1 else value
+            row = idx // dr.opaque(mi.UInt32, cur_k)
+            i = dr.gather(mi.UInt32, row_idx, row)
+            j = idx - row * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0)
+            value = luminance(self.element(i, j, True))
+            dr.eval(value)
+            col = idx // dr.opaque(mi.UInt32, r)
+            src = (idx - col * dr.opaque(mi.UInt32, r)) * dr.opaque(mi.UInt32, cur_k) + col
+            summed = dr.gather(mi.Float, value, src)
+            summed = dr.block_reduce(dr.ReduceOp.Add, summed, r, mode="symbolic") if r > 1 else summed
             dr.scatter(sums, summed, dr.arange(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0))
             dr.eval(sums)
+            del value, summed
         dr.sync_thread()
         self.stats.add(stage, r * n, time.perf_counter() - t0)
         return np.array(sums, dtype=np.float64)
 
     def _full_row_tiles(self, row_idx: mi.UInt32):
-        """Tiles of at most ``chunk`` elements over rows ``row_idx`` x all n columns.
+        """Row-major tiles of at most ``chunk`` elements over rows ``row_idx`` x all n columns.
 
-        Yields (local row, gather-point index i, column j, share of the rows done after this tile);
-        offsets are opaque so every tile reuses one compiled kernel.
+        Yields (local row, gather-point index i, column j, share of the rows done after this tile).
         """
         r = dr.width(row_idx)
-        for r0, cur_r, _, row, j in self._tiles(r, self.n):
-            yield row, dr.gather(mi.UInt32, row_idx, row), j, (r0 + cur_r) / r
-
-    def _tiles(self, rows: int, cols: int):
-        """Row-major tiles of at most ``chunk`` elements over rows x cols.
-
-        Yields (first row, rows, columns in the tile, row index, column index) with opaque offsets, so
-        every tile reuses one compiled kernel.
-        """
-        nk = min(cols, self.chunk)
-        nr = max(1, min(rows, self.chunk // nk))
-        for r0 in range(0, rows, nr):
-            cur_r = min(nr, rows - r0)
-            for k0 in range(0, cols, nk):
-                cur_k = min(nk, cols - k0)
-                idx = dr.arange(mi.UInt32, cur_r * cur_k)
-                local_i = idx // dr.opaque(mi.UInt32, cur_k)
-                yield (r0, cur_r, cur_k, local_i + dr.opaque(mi.UInt32, r0),
-                       idx - local_i * dr.opaque(mi.UInt32, cur_k) + dr.opaque(mi.UInt32, k0))
+        for tile in self._lane_tiles(r, self.n, row_idx, slot_major=False):
+            yield tile.pos, tile.i, tile.k, tile.end / r
 
     def rows(self, row_idx: mi.UInt32, stage: str = "rows") -> np.ndarray:
         """Full rows A(row_idx, :) as a float32 numpy array of shape (r, n, C) (see :meth:`rows_tensor`)."""

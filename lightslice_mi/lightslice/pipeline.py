@@ -19,7 +19,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.kernel import TransportMatrix, coherent_order
+from lightslice_mi.core.kernel import PairFn, TransportMatrix, coherent_order
 from lightslice_mi.core.stats import timed
 from lightslice_mi.lightslice.clustering import initial_clusters
 from lightslice_mi.lightslice.lobes import (
@@ -158,11 +158,13 @@ def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, colum
                            local_share=local_share), k
 
 
-def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
-                K: int, lobes: LobeSplit | None, times: dict[str, float]) -> tuple[mi.Spectrum, int]:
-    """Step 5: gather point i (sample t = i mod s) of slice S uses the t-th representative of each of
-    S's clusters (glossy gather points ``glossy`` average K of them); only S's rows of those columns are
-    traced. Then the lobe cones' exact sums. Returns the estimate and the number of lobe pairs."""
+def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
+                         K: int, lobes: LobeSplit | None) -> tuple[PairFn, mi.UInt32]:
+    """Step 5's (gather point, slot) -> (representative, weight, mask) map and its row order
+    (:func:`~lightslice_mi.core.kernel.coherent_order` by slice and sample).
+
+    Gather point i (sample t = i mod s) of slice S uses the t-th representative of each of S's
+    clusters (glossy gather points ``glossy`` weigh it 1 / K: they average K of them)."""
     gp = A.gp
     c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
     slice_id = slices.slice_id
@@ -191,7 +193,22 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
         return j, w, ok & (w > 0)
 
     sl_np = np.asarray(slice_id)
-    order = coherent_order(s, sl_np, sl_np != INVALID_SLICE)
+    return pairs, coherent_order(s, sl_np, sl_np != INVALID_SLICE)
+
+
+def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
+                K: int, lobes: LobeSplit | None, times: dict[str, float]) -> tuple[mi.Spectrum, int]:
+    """Step 5: every gather point's sum over its slice's cluster representatives
+    (:func:`reconstruction_pairs`); only S's rows of those columns are traced. Then the lobe cones'
+    exact sums and the glossy gather points' extra representatives. Returns the estimate and the
+    number of lobe pairs."""
+    gp = A.gp
+    c_max, s = clusters.c_max, gp.spp
+    slice_id = slices.slice_id
+    rep_col, rep_w = clusters.rep_col, clusters.rep_weight
+    cones = lobes.cones if lobes is not None else None
+    in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
+    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, K, lobes)
     with timed(times, "reconstruction"):
         estimate = A.accumulate(c_max, pairs, stage="reconstruction", order=order) if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
