@@ -20,6 +20,7 @@ from lightslice_mi import check_variant
 from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.budget import check as check_budget
 from lightslice_mi.core.budget import common_parts
+from lightslice_mi.core.budget import peak as peak_parts
 from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.gather import sample_gather_points, splat
 from lightslice_mi.core.importance import PILOT_ROWS, select_vpls
@@ -97,8 +98,12 @@ class ManyLightsIntegrator(ADIntegrator):
         if film.sample_border():
             size += 2 * film.rfilter().border_size()
         m = int(size[0]) * int(size[1]) * int(spp)
-        parts = {**common_parts(m, self.num_vpls, self.vpl_candidates), **self.memory_parts(m, self.num_vpls)}
-        return check_budget(self.plugin_name, parts, m, self.num_vpls, self.vpl_candidates)
+        return check_budget(self.plugin_name, self.memory_peak(m), m, self.num_vpls, self.vpl_candidates)
+
+    def memory_peak(self, m: int) -> dict[str, float]:
+        """The buffers held at the estimated peak of a render of m gather points (bytes by name)."""
+        always, selection, solve = common_parts(m, self.num_vpls, self.vpl_candidates)
+        return peak_parts(always, [selection, {**solve, **self.memory_parts(m, self.num_vpls)}])
 
     #: The subclass's own progress stages (names as reported) with rough shares of a render's time.
     STAGES: dict[str, float] = {}

@@ -106,8 +106,10 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def memory_parts(self, m: int, n: int) -> dict[str, float]:
         # a kd-tree leaf holds between half and all of the slice size: at most 2 m / size slices
         r = min(m, 2 * -(-m // slice_size(m, self.max_slice_size)))
-        return {"R": 2 * r * n * ELEMENT_BYTES,  # R and its lobe-masked copy
-                "refinement": min(DEFAULT_BATCH_BYTES, r * n * BATCH_BYTES_PER_COLUMN) + 13 * r * n,
+        rows = r * n * ELEMENT_BYTES
+        refinement = min(DEFAULT_BATCH_BYTES, r * n * BATCH_BYTES_PER_COLUMN) + 13 * r * n
+        # the lobe-masked copy of R exists only before the refinement starts
+        return {"R": rows, "refinement (or R's lobe-masked copy)": max(refinement, rows),
                 "slices and estimate": m * 64}
 
     # ---------------------------------------------------------------------------------------------

@@ -26,11 +26,14 @@ def test_render_that_cannot_fit_is_refused_before_allocating(monkeypatch):
 
 
 def test_estimate_grows_with_the_render_and_covers_the_matrix():
-    integ = mi.load_dict({"type": "lightslice"})
-    small = sum({**budget.common_parts(10_000, 1000, 4), **integ.memory_parts(10_000, 1000)}.values())
-    big = {**budget.common_parts(3_686_400, 300_000, 4), **integ.memory_parts(3_686_400, 300_000)}
+    small = sum(mi.load_dict({"type": "lightslice", "num_vpls": 1000}).memory_peak(10_000).values())
+    big = mi.load_dict({"type": "lightslice", "num_vpls": 300_000}).memory_peak(3_686_400)
     assert sum(big.values()) > small
     assert big["R"] >= 300 * 300_000 * budget.ELEMENT_BYTES  # at least one row of A per slice
+    # the candidates are freed before the solve: the peak holds one phase's buffers, not both
+    assert "VPL candidates" not in big and big["VPLs"] == 300_000 * budget.VPL_BYTES
+    few = mi.load_dict({"type": "lightslice", "num_vpls": 300_000, "vpl_candidates": 64}).memory_peak(10_000)
+    assert few["VPL candidates"] == 64 * 300_000 * budget.VPL_BYTES and "R" not in few
 
 
 def test_cli_exit_status_and_one_line(tmp_path):

@@ -2,8 +2,11 @@
 
 The estimate adds the buffers whose size follows from the render's settings (m gather points, n VPLs,
 c candidates per VPL) and the integrator's own (R, refinement, light tree, ...), at the bytes per item
-measured on this package's data layout (``docs/design.md``, "Memory"). What is left out (Dr.Jit's
-kernel cache, Python) is the fixed ``BASE_BYTES``. The render stops with a :class:`LightsliceError`
+measured on this package's data layout (``docs/design.md``, "Memory"). A render has two phases that do
+not overlap: the VPL selection holds the c n candidates; the solve holds the n kept VPLs and the
+integrator's buffers (the candidates are freed in between), so the estimate is what every phase holds
+(base, gather points) plus the larger of the two. What is left out (Dr.Jit's kernel cache, Python) is
+the fixed ``BASE_BYTES``. The render stops with a :class:`LightsliceError`
 naming the settings to lower when the estimate exceeds ``USABLE_SHARE`` of the memory available to the
 process (the smaller of ``MemAvailable`` and the cgroup limit), instead of being killed mid-render.
 """
@@ -59,15 +62,24 @@ def available_bytes() -> int:
     return int(avail)
 
 
-def common_parts(m: int, n: int, candidates: int) -> dict[str, float]:
-    """Buffers every integrator has: gather points and VPLs (the candidates exist during selection)."""
-    return {"base": BASE_BYTES, "gather points": m * GATHER_POINT_BYTES,
-            "VPLs": n * max(1, candidates) * VPL_BYTES}
+Parts = dict[str, float]
 
 
-def check(plugin: str, parts: dict[str, float], m: int, n: int, candidates: int,
+def common_parts(m: int, n: int, candidates: int) -> tuple[Parts, Parts, Parts]:
+    """Buffers every integrator has: (both phases, selection phase, solve phase)."""
+    selection = {"VPL candidates": n * candidates * VPL_BYTES} if candidates > 1 else {}
+    return ({"base": BASE_BYTES, "gather points": m * GATHER_POINT_BYTES}, selection,
+            {"VPLs": n * VPL_BYTES})
+
+
+def peak(always: Parts, phases: list[Parts]) -> Parts:
+    """The parts held at the estimate's peak: ``always`` and the largest of ``phases``."""
+    return {**always, **max(phases, key=lambda ph: sum(ph.values()), default={})}
+
+
+def check(plugin: str, parts: Parts, m: int, n: int, candidates: int,
           available: int | None = None) -> float:
-    """Raise if the render of ``parts`` (bytes) cannot fit; returns the estimate in bytes."""
+    """Raise if the parts held at the peak (bytes, see :func:`peak`) cannot fit; returns the estimate."""
     total = float(sum(parts.values()))
     avail = available_bytes() if available is None else available
     if total > USABLE_SHARE * avail:
