@@ -256,10 +256,12 @@ def main(argv: list[str] | None = None) -> None:
                                                     ("vpl_importance", "slice_sampling", "refinement",
                                                      "reconstruction")) if "times" in r else ""}
                          for r in rows]
+                crop_text = (f"Crops: four 64x64 windows against Mitsuba's `path` at {args.crop_spp} spp "
+                             "(average relative error per crop, the ratio of the crop means, and the path "
+                             "crop's own noise from two halves; the render's own 4-spp pixel noise is part "
+                             "of the error). " if args.crop_spp > 0 else "")
                 md = ("LightSlice at its defaults, max_depth 8, seed 0; each render in its own process. "
-                      f"Crops: four 64x64 windows against Mitsuba's `path` at {args.crop_spp} spp (average "
-                      "relative error per crop, the ratio of the crop means, and the path crop's own noise "
-                      "from two halves; the render's own 4-spp pixel noise is part of the error). "
+                      + crop_text +
                       "Error: average relative error against the exact VPL sums on the reference pixels "
                       "(95 % bootstrap interval). Stages: VPL importance / slice sampling / refinement / "
                       "reconstruction seconds. Tracing: the stages' kernel share of the time; raw: shadow "
