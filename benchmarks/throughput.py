@@ -28,7 +28,7 @@ import lightslice_mi  # noqa: F401  (libLLVM, variant)
 from benchmarks.common import md_table, shared_scenes, write_results  # noqa: E402
 from lightslice_mi.core.gather import sample_gather_points  # noqa: E402
 from lightslice_mi.core.kernel import TransportMatrix  # noqa: E402
-from lightslice_mi.core.vpl import VPLKind, generate_vpls  # noqa: E402
+from lightslice_mi.core.vpl import generate_vpls  # noqa: E402
 from lightslice_mi.scene import load_scene  # noqa: E402
 
 SCENES = ["staircase2/scene.xml", "sponza/sunsky.xml"]
@@ -38,33 +38,20 @@ def raw_ray_test(A: TransportMatrix, rows: int | np.ndarray) -> tuple[int, float
     """Trace only the shadow ray of every (row, VPL) pair; no shading. Returns (rays, seconds).
 
     ``rows``: the first ``rows`` rows, or an explicit array of row indices (e.g. only valid gather
-    points, so that sky pixels do not make the rate look better than it is).
+    points, so that sky pixels do not make the rate look better than it is). Row-major lanes: a row's
+    VPLs side by side, as in a full row of A (:meth:`TransportMatrix.shadow_ray_only`).
     """
     row_idx = np.arange(rows) if isinstance(rows, (int, np.integer)) else np.asarray(rows)
-    n, chunk = A.n, A.chunk
-    nr = max(1, chunk // n)
-    gp, vp = A.gp, A.vpls
-    row_dr = mi.UInt32(row_idx.astype(np.uint32))
-    total, t0 = 0, time.perf_counter()
-    for r0 in range(0, len(row_idx), nr):
-        cur = min(nr, len(row_idx) - r0)
-        idx = dr.arange(mi.UInt32, cur * n)
-        li = idx // dr.opaque(mi.UInt32, n)
-        i = dr.gather(mi.UInt32, row_dr, li + dr.opaque(mi.UInt32, r0))
-        j = idx - li * dr.opaque(mi.UInt32, n)
-        si = dr.zeros(mi.SurfaceInteraction3f)
-        si.p = dr.gather(mi.Point3f, gp.si.p, i)
-        si.n = dr.gather(mi.Normal3f, gp.si.n, i)
-        p = dr.gather(mi.Point3f, vp.p, j)
-        d = dr.gather(mi.Vector3f, vp.n, j)
-        is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
-        ray = dr.select(is_dir, si.spawn_ray(d), si.spawn_ray_to(p))
-        hit = A.scene.ray_test(ray)
-        count = dr.block_reduce(dr.ReduceOp.Add, mi.UInt32(hit), n, mode="symbolic")
-        dr.eval(count)
-        total += cur * n
+    n = A.n
+
+    def pairs(i, k):
+        return k, mi.Float(1.0), k < n
+
     dr.sync_thread()
-    return total, time.perf_counter() - t0
+    t0 = time.perf_counter()
+    A.accumulate(n, pairs, stage="raw_ray_test", order=mi.UInt32(row_idx.astype(np.uint32)), raw=True,
+                 slot_major=False)
+    return len(row_idx) * n, time.perf_counter() - t0
 
 
 def kernel_elements(A: TransportMatrix, rows: int) -> tuple[int, float]:
@@ -113,7 +100,6 @@ def _timed(fn) -> float:
 
 def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int) -> list[dict]:
     """Element and raw shadow-ray rates of LightSlice's reconstruction and slice sampling (see above)."""
-    from lightslice_mi.lightslice.lobes import glossy_without_cone
     from lightslice_mi.lightslice.pipeline import reconstruction_pairs
 
     scene = load_scene(shared_scenes() / rel, resolution=res, spp=spp, params={"max_depth": 8})
@@ -121,10 +107,7 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int) -> list
     integ.render(scene, seed=0, spp=spp)
     last, gp = integ.last_result, integ.last_gather
     A = TransportMatrix(scene, gp, integ.last_vpls, integ.clamp, integ.max_depth)
-    cones = last.lobes.cones if last.lobes is not None else None
-    glossy = glossy_without_cone(gp, cones)
-    K = integ.glossy_samples if len(glossy) else 1
-    pairs, order = reconstruction_pairs(A, last.slices, last.clusters, glossy, K, last.lobes)
+    pairs, order = reconstruction_pairs(A, last.slices, last.clusters, last.glossy, last.K, last.lobes)
     c_max = last.clusters.c_max
     base = {"scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": A.n}
     out = []

@@ -155,7 +155,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             glossy_gather_points=int(len(glossy)) if K > 1 else 0, glossy_samples=K,
             clustering=clusters.stats,
         )
-        self.last_result = LightSliceResult(slices, reduced, initial, clusters, lobes)
+        self.last_result = LightSliceResult(slices, reduced, initial, clusters, lobes, glossy, K)
         return estimate
 
     # results of the last render, for pictures and notebooks

@@ -96,6 +96,8 @@ class LightSliceResult:
     initial: GlobalClusters
     clusters: PerSliceClusters
     lobes: LobeSplit | None
+    glossy: np.ndarray  # gather points that average K representatives per cluster
+    K: int
 
 
 def slice_size(m: int, max_slice_size: int = 0) -> int:
