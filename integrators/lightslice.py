@@ -10,7 +10,7 @@ from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 
 from lightslice_mi.backend.jit import release_memory
-from lightslice_mi.core.budget import ELEMENT_BYTES
+from lightslice_mi.core.budget import CHANNEL_BYTES
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
@@ -25,7 +25,13 @@ from lightslice_mi.lightslice.pipeline import (
     slice_size,
     split_lobes,
 )
-from lightslice_mi.lightslice.planning import BATCH_BYTES_PER_COLUMN, DEFAULT_BATCH_BYTES
+from lightslice_mi.lightslice.planning import (
+    BATCH_BYTES_PER_COLUMN,
+    DEFAULT_BATCH_BYTES,
+    PREPASS_BYTES_PER_ENTRY,
+    keeps_prepass,
+    use_luminance,
+)
 from lightslice_mi.lightslice.refinement import PerSliceClusters
 from lightslice_mi.lightslice.slicing import Slices
 
@@ -54,7 +60,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
        widest axis until a slice S_i holds at most ``max_slice_size`` gather points.
     2. **Slice sampling**: one random gather point per slice; its full row of A over all n VPLs is row
        i of the reduced matrix R (r x n). R includes the gather point's BSDF (the authors' code leaves
-       it out), so that on glossy materials the norms ||R_j|| follow the actual contributions.
+       it out), so that on glossy materials the norms ||R_j|| follow the actual contributions. R holds
+       the luminance of A's elements when the refinement clusters luminance (local matrices of at
+       least four rows: every default render), RGB otherwise.
     3. **Initial light clustering** (:func:`~lightslice_mi.lightslice.clustering.initial_clusters`):
        the columns of R clustered with the cost of eqs. (1)-(2),
        d(p, q) = ||R_p|| ||R_q|| ||R̄_p - R̄_q||^2, by Hasan et al.'s multi-set sampling into
@@ -106,8 +114,12 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def memory_parts(self, m: int, n: int) -> dict[str, float]:
         # a kd-tree leaf holds between half and all of the slice size: at most 2 m / size slices
         r = min(m, 2 * -(-m // slice_size(m, self.max_slice_size)))
-        rows = r * n * ELEMENT_BYTES
-        refinement = min(DEFAULT_BATCH_BYTES, r * n * BATCH_BYTES_PER_COLUMN) + 13 * r * n
+        ch = 1 if use_luminance(None, min(self.neighbors, r - 1) + 1) else 3
+        rows = r * n * ch * CHANNEL_BYTES
+        # batch state, the local matrices' coordinates, the pre-pass's norms and flags (if kept)
+        prepass = PREPASS_BYTES_PER_ENTRY if keeps_prepass(r, n) else 0
+        refinement = (min(DEFAULT_BATCH_BYTES, r * n * BATCH_BYTES_PER_COLUMN)
+                      + (ch * CHANNEL_BYTES + prepass + 4) * r * n)
         # the lobe-masked copy of R exists only before the refinement starts
         return {"R": rows, "refinement (or R's lobe-masked copy)": max(refinement, rows),
                 "slices and estimate": m * 64}
@@ -128,7 +140,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         with timed(times, "slicing", A.progress):
             slices, max_size = slice_gather_points(A, self.max_slice_size)
         with timed(times, "slice_sampling", A.progress):
-            reduced = sample_slices(A, slices, seed)
+            reduced = sample_slices(A, slices, seed, self.neighbors)
         lobes = None
         with timed(times, "lobe_setup", A.progress):
             if self.lobes:
@@ -183,7 +195,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         return slice_map_picture(self.last_slices.slice_id, self.last_gather)
 
     def matrix_picture(self) -> np.ndarray:
-        """The last render's reduced matrix R (rows = slices, columns = VPLs by cluster), uint8."""
+        """The last render's reduced matrix R (rows = slices, columns = VPLs by cluster), uint8; grey
+        where R holds luminance (the default)."""
         if self.last_R is None:
             raise RuntimeError("matrix_picture(): render a scene first")
         return matrix_picture(self.last_R.numpy(), self.last_assign)

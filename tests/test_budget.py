@@ -29,7 +29,7 @@ def test_estimate_grows_with_the_render_and_covers_the_matrix():
     small = sum(mi.load_dict({"type": "lightslice", "num_vpls": 1000}).memory_peak(10_000).values())
     big = mi.load_dict({"type": "lightslice", "num_vpls": 300_000}).memory_peak(3_686_400)
     assert sum(big.values()) > small
-    assert big["R"] >= 300 * 300_000 * budget.ELEMENT_BYTES  # at least one row of A per slice
+    assert big["R"] >= 300 * 300_000 * budget.CHANNEL_BYTES  # at least one luminance row of A per slice
     # the candidates are freed before the solve: the peak holds one phase's buffers, not both
     assert "VPL candidates" not in big and big["VPLs"] == 300_000 * budget.VPL_BYTES
     few = mi.load_dict({"type": "lightslice", "num_vpls": 300_000, "vpl_candidates": 64}).memory_peak(10_000)

@@ -1,7 +1,8 @@
 """What the plugins compute does not change under refactoring: renders against committed EXRs.
 
-The EXRs in ``tests/data/golden`` come from ``python tests/golden.py`` at the commit that added them;
-a change that legitimately alters an image must regenerate them and say why.
+The EXRs in ``tests/data/golden/<isa>`` come from ``python tests/golden.py`` at the commit that added
+them, on a CPU of that instruction set (see :mod:`golden`); a change that legitimately alters an image
+must regenerate every set it can and say why.
 """
 
 from __future__ import annotations
@@ -26,7 +27,11 @@ def golden_scene(request):
 @pytest.mark.parametrize("plugin", golden.INTEGRATORS)
 def test_render_matches_golden(golden_scene, plugin):
     name, scene = golden_scene
-    ref = read_exr(golden.DATA / f"{name}_{plugin}.exr")[..., :3]
+    path = golden.DATA / f"{name}_{plugin}.exr"
+    if not path.exists():
+        pytest.skip(f"no golden images for this CPU's instruction set ({golden.isa()}): "
+                    "write them with python tests/golden.py")
+    ref = read_exr(path)[..., :3]
     img = golden.render(scene, plugin)
     assert img.shape == ref.shape
     diff = float(np.abs(img - ref).max()) / max(float(np.abs(ref).max()), 1e-12)

@@ -90,14 +90,24 @@ def test_no_lobes_on_lambertian(cbox_path):
 
 
 def test_lobes_lower_glossy_error():
+    """Where gather points have a lobe cone (staircase2's polished floor), the exact cone sums cut
+    LightSlice's error against the brute force by more than half, and the whole image is no worse."""
     scene = load(STAIRCASE, 128, 72, 2, max_depth=8)
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 20000}, seed=0)
-    errs = {}
+    errs, floor = {}, {}
     for lobes in (True, False):
         img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000, "lobes": lobes}, seed=0)
-        errs[lobes] = metrics.avg_relative_error(img, ref)
         assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
-    assert errs[True] <= 0.05 and errs[True] < 0.6 * errs[False], errs
+        err = metrics.relative_error_map(img, ref)
+        if lobes:  # gather point i is sample i mod spp of pixel i // spp
+            cos = np.asarray(integ.last_result.lobes.cones.cos).reshape(-1, 2)
+            mask = (cos < 1.5).any(axis=1).reshape(err.shape)
+        errs[lobes] = float(err.mean())
+        floor[lobes] = err
+    assert mask.mean() > 0.05, "staircase2's floor has lost its cones"
+    on_floor = {k: float(v[mask].mean()) for k, v in floor.items()}
+    assert on_floor[True] < 0.5 * on_floor[False], on_floor
+    assert errs[True] <= 0.05 and errs[True] < errs[False], errs
 
 
 def test_near_full_budget_glossy_is_close_to_reference():

@@ -23,8 +23,10 @@ GIB = 2**30
 GATHER_POINT_BYTES = 300
 #: Resident bytes per VPL, candidates included (surface interaction, BSDF, intensity, kind).
 VPL_BYTES = 1024
-#: Bytes per RGB float element of a row-of-A tensor (R, MRCS's sampled rows).
-ELEMENT_BYTES = 12
+#: Bytes per channel of an element of a row-of-A tensor (float32).
+CHANNEL_BYTES = 4
+#: Bytes per RGB element of a row-of-A tensor (R in RGB, MRCS's sampled rows).
+ELEMENT_BYTES = 3 * CHANNEL_BYTES
 #: Bytes per light-tree node (boxes, cones, emission bounds per lobe level, on the host and the device).
 LIGHT_TREE_NODE_BYTES = 400
 #: Dr.Jit, LLVM kernels, the scene and Python: present in every render.

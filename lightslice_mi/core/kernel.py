@@ -327,15 +327,16 @@ class TransportMatrix:
 
         return self.accumulate(n, pairs, stage=stage, slot_major=slot_major)
 
-    def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows") -> mi.TensorXf:
-        """Full rows A(row_idx, :) as a device tensor of shape (r, n, C), C = 3 (RGB) or 1 (mono).
+    def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows", mono: bool = False) -> mi.TensorXf:
+        """Full rows A(row_idx, :) as a device tensor of shape (r, n, C): C = 3 (RGB), or 1 (a mono
+        variant, or the rows' luminance with ``mono``).
 
         Each chunk is evaluated, then copied into the tensor's storage on the device, so the r x n
         rows never make a round trip through host memory (a scatter from inside the shadow-ray
         kernel is slower: docs/design.md).
         """
         r, n = dr.width(row_idx), self.n
-        channels = dr.size_v(mi.Spectrum)
+        channels = 1 if mono else dr.size_v(mi.Spectrum)
         if r == 0 or n == 0:
             return mi.TensorXf(dr.zeros(mi.Float, 0), shape=(r, n, channels))
         if r * n * channels >= 2**32:
@@ -345,6 +346,8 @@ class TransportMatrix:
         t0 = time.perf_counter()
         for row, i, j, done in self._full_row_tiles(row_idx):
             value = self.element(i, j, True)
+            if mono:
+                value = [luminance(value)]
             dr.eval(value)
             base = (row * dr.opaque(mi.UInt32, n) + j) * channels
             for c in range(channels):

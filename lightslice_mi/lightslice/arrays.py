@@ -18,18 +18,24 @@ CHUNK = 32
 
 
 def check_reduced(R) -> tuple[int, int]:
+    """(r, n) of a reduced matrix: an ``mi.TensorXf`` of shape (r, n, C), C = 1 (luminance) or 3 (RGB)."""
     if not isinstance(R, mi.TensorXf):
         raise LightsliceError(
-            f"clustering: R must be an mi.TensorXf of shape (r, n, 3), got {type(R).__name__}")
-    if len(R.shape) != 3 or R.shape[2] != 3:
-        raise LightsliceError(f"clustering: R must have shape (r, n, 3), got {tuple(R.shape)}")
-    r, n = int(R.shape[0]), int(R.shape[1])
+            f"clustering: R must be an mi.TensorXf of shape (r, n, 1 or 3), got {type(R).__name__}")
+    if len(R.shape) != 3 or R.shape[2] not in (1, 3):
+        raise LightsliceError(f"clustering: R must have shape (r, n, 1 or 3), got {tuple(R.shape)}")
+    r, n, c = int(R.shape[0]), int(R.shape[1]), int(R.shape[2])
     if r < 1 or n < 1:
         raise LightsliceError(f"clustering: R must have r >= 1 rows and n >= 1 columns, got {tuple(R.shape)}")
-    if r * n * 3 >= 2**32:
+    if r * n * c >= 2**32:
         raise LightsliceError(
-            f"clustering: R with {r} x {n} x 3 entries exceeds 32-bit indexing; use fewer rows")
+            f"clustering: R with {r} x {n} x {c} entries exceeds 32-bit indexing; use fewer rows")
     return r, n
+
+
+def channels(R: mi.TensorXf) -> int:
+    """C of a reduced matrix of shape (r, n, C): 1 (luminance) or 3 (RGB)."""
+    return int(R.shape[2])
 
 
 def u32(a) -> mi.UInt32:

@@ -1,7 +1,8 @@
 """Stage 3 of LightSlice (paper, Sec. 3): Initial Light Clustering of the columns of R.
 
-Notation: R is the r x n reduced matrix (``mi.TensorXf`` of shape (r, n, 3), RGB); column p of R is the
-vector R_p of length 3r with norm ||R_p||. Clusters C_k are sets of columns (lights).
+Notation: R is the r x n reduced matrix (``mi.TensorXf`` of shape (r, n, C): C = 1, its luminance, as
+LightSlice samples it, or C = 3, RGB); column p of R is the vector R_p of length Cr with norm ||R_p||.
+Clusters C_k are sets of columns (lights).
 
 Eq. (2) distance between columns:   d(p, q) = ||x_p|| ||x_q|| ||x̄_p - x̄_q||^2
 Eq. (1) summed over pairs of a cluster has the closed form
@@ -30,29 +31,30 @@ import numpy as np
 
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightslice.arrays import UNROLL_ROWS, check_reduced, f32, f64, to_np, u32
+from lightslice_mi.lightslice.arrays import UNROLL_ROWS, channels, check_reduced, f32, f64, to_np, u32
 
 
 def column_norms(R: mi.TensorXf) -> mi.Float:
-    """||R_p|| for every column p (float64 accumulation over the 3r entries)."""
+    """||R_p|| for every column p (float64 accumulation over the Cr entries)."""
     return column_norms_dot(R, None)[0]
 
 
 def column_norms_dot(R: mi.TensorXf, S: mi.Float | None):
-    """(||R_p||, R_p . S) for every column; ``S`` is a 3r vector (or None). One loop over rows."""
+    """(||R_p||, R_p . S) for every column; ``S`` is a Cr vector (or None). One loop over rows."""
     r, n = check_reduced(R)
+    C = channels(R)
     Ra = R.array
     p = dr.arange(mi.UInt32, n)
     n2 = dr.zeros(mi.Float64, n)
     dot = dr.zeros(mi.Float64, n)
 
     def body(j, n2, dot):
-        base = (j * n + p) * 3
-        for c in range(3):
+        base = (j * n + p) * C
+        for c in range(C):
             v = mi.Float64(dr.gather(mi.Float, Ra, base + c))
             n2 = n2 + v * v
             if S is not None:
-                dot = dot + v * mi.Float64(dr.gather(mi.Float, S, j * 3 + c))
+                dot = dot + v * mi.Float64(dr.gather(mi.Float, S, j * C + c))
         return n2, dot
 
     j = dr.zeros(mi.UInt32, n)
@@ -64,18 +66,19 @@ def column_norms_dot(R: mi.TensorXf, S: mi.Float | None):
 
 
 def row_sums(R: mi.TensorXf, chunk: int = 1024) -> mi.Float:
-    """sum_p R_p as a 3r vector (index j*3 + c): each lane sums a chunk of one (row, channel) in
+    """sum_p R_p as a Cr vector (index j*C + c): each lane sums a chunk of one (row, channel) in
     float64, the chunks are added on the host in order. Deterministic, unlike atomic scatter-adds."""
     r, n = check_reduced(R)
+    C = channels(R)
     nch = -(-n // chunk)
-    lane = dr.arange(mi.UInt32, r * 3 * nch)
+    lane = dr.arange(mi.UInt32, r * C * nch)
     jc = lane // nch
     k0 = (lane - jc * nch) * chunk
     k1 = dr.minimum(k0 + chunk, n)
-    base = (jc // 3) * (n * 3) + jc % 3
-    _, acc = dr.while_loop((k0, dr.zeros(mi.Float64, r * 3 * nch)), lambda k, a: k < k1,
-                           lambda k, a: (k + 1, a + mi.Float64(dr.gather(mi.Float, R.array, base + k * 3))))
-    return f32(to_np(acc).astype(np.float64).reshape(r * 3, nch).sum(1))
+    base = (jc // C) * (n * C) + jc % C
+    _, acc = dr.while_loop((k0, dr.zeros(mi.Float64, r * C * nch)), lambda k, a: k < k1,
+                           lambda k, a: (k + 1, a + mi.Float64(dr.gather(mi.Float, R.array, base + k * C))))
+    return f32(to_np(acc).astype(np.float64).reshape(r * C, nch).sum(1))
 
 
 def count_sketch(R: mi.TensorXf, w: mi.Float, proj_dim: int,
@@ -84,11 +87,12 @@ def count_sketch(R: mi.TensorXf, w: mi.Float, proj_dim: int,
 
     A balanced count sketch: the 3r coordinates are randomly permuted and cut into D groups, each
     coordinate enters its group's dim with a random sign. E ||P R̄_p||^2 = 1 and inner products are
-    preserved in expectation, like a dense Gaussian projection, at O(r n) cost. When 3r <= proj_dim the
+    preserved in expectation, like a dense Gaussian projection, at O(r n) cost. When Cr <= proj_dim the
     columns are used unprojected.
     """
     r, n = check_reduced(R)
-    dims = 3 * r
+    C = channels(R)
+    dims = C * r
     if dims <= proj_dim:
         D, g = dims, 1
         coord = np.arange(dims)
@@ -113,12 +117,12 @@ def count_sketch(R: mi.TensorXf, w: mi.Float, proj_dim: int,
     for k in range(g) if g <= UNROLL_ROWS else ():
         z = dr.gather(mi.UInt32, coord_dr, d * g + k)
         s = dr.gather(mi.Float, sign_dr, d * g + k)
-        acc += s * dr.gather(mi.Float, Ra, ((z // 3) * n + p) * 3 + z % 3, s != 0)
+        acc += s * dr.gather(mi.Float, Ra, ((z // C) * n + p) * C + z % C, s != 0)
     if g > UNROLL_ROWS:
         def body(k, acc):
             z = dr.gather(mi.UInt32, coord_dr, d * g + k)
             s = dr.gather(mi.Float, sign_dr, d * g + k)
-            return k + 1, acc + s * dr.gather(mi.Float, Ra, ((z // 3) * n + p) * 3 + z % 3, s != 0)
+            return k + 1, acc + s * dr.gather(mi.Float, Ra, ((z // C) * n + p) * C + z % C, s != 0)
 
         _, acc = dr.while_loop((dr.zeros(mi.UInt32, D * n), acc), lambda k, a: k < g, body)
     wp = dr.gather(mi.Float, w, p)
@@ -148,7 +152,7 @@ def initial_clusters(R: mi.TensorXf, num_clusters: int, seed: int, proj_dim: int
     if int(proj_dim) < 1:
         raise LightsliceError(f"initial_clusters: proj_dim must be >= 1, got {proj_dim!r}")
     rng = numpy_rng(seed, Stream.INITIAL_CLUSTERING)
-    rowsum = row_sums(R)  # sum_q R_q, a 3r vector
+    rowsum = row_sums(R)  # sum_q R_q, a Cr vector
     w, dot = column_norms_dot(R, rowsum)
     w_np = to_np(w).astype(np.float64)
     stats = {"t_norms": time.perf_counter() - t0}

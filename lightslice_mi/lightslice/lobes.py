@@ -22,7 +22,10 @@ norms), and a representative inside K_i contributes nothing. Both parts are unbi
    Wider lobes (roughness ~0.1 and up) cover too many VPLs to sum and are left to the clusters.
 2. :func:`cone_candidates` bounds, per slice, the cones of its gather points (apex sphere, axis cone,
    widest half-angle) and keeps the VPLs that may fall in one of them: O(r n) cheap tests.
-3. :func:`cone_pairs` tests each cone gather point against its slice's candidates and compresses the
+   :func:`cone_groups` and :func:`group_candidates` repeat the bound for runs of ``CONE_GROUP``
+   nearby cone gather points of a slice against the slice's candidates: a slice's cones point in
+   many directions, a run's are alike, so its list is much shorter.
+3. :func:`cone_pairs` tests each cone gather point against its group's candidates and compresses the
    hits into (gather point, VPL) pairs; :func:`cone_sums` evaluates them, :func:`mask_rows` zeroes
    them in R.
 4. The transposed peak: a VPL on a polished surface emits into a narrow lobe, and the gather points
@@ -65,6 +68,8 @@ NO_CONE = 2.0
 CHUNK = 1 << 22
 #: Most tests in one group of :func:`cone_pairs` (lane offsets stay below 2^32).
 GROUP_TESTS = 1 << 31
+#: Gather points per group of the cone sums' second candidate filter (docs/design.md, "Cone groups").
+CONE_GROUP = 16
 
 
 @dataclass
@@ -166,6 +171,90 @@ def _spheres(x: np.ndarray, sid: np.ndarray, num_slices: int) -> tuple[np.ndarra
     return centre, rho
 
 
+def _cone_bounds(A: TransportMatrix, cones: LobeCones, has: np.ndarray, gid: np.ndarray, count: int):
+    """Per group of cone gather points (``gid`` of the gather points ``has``): the sphere (centre,
+    rho) of their apexes, the cone (axis a, half-angle beta) of their axes, their widest half-angle."""
+    x = np.asarray(A.gp.si.p, np.float64).T[has]
+    ax = np.asarray(cones.axis, np.float64).T[has]
+    th = np.arccos(np.clip(np.asarray(cones.cos, np.float64)[has], -1.0, 1.0))
+    centre, rho = _spheres(x, gid, count)
+    a = np.stack([np.bincount(gid, ax[:, k], count) for k in range(3)], 1)
+    a /= np.maximum(np.linalg.norm(a, axis=1), 1e-12)[:, None]
+    beta = np.zeros(count)
+    np.maximum.at(beta, gid, np.arccos(np.clip(np.sum(ax * a[gid], 1), -1.0, 1.0)))
+    theta = np.zeros(count)
+    np.maximum.at(theta, gid, th)
+    return centre, rho, a, beta, theta
+
+
+def cone_groups(cones: LobeCones, slice_id: np.ndarray, num_slices: int,
+                size: int = CONE_GROUP) -> tuple[np.ndarray, np.ndarray]:
+    """Groups of at most ``size`` cone gather points of one slice, consecutive in index order (nearby
+    pixels, so their cones are alike): ``(group_id, group_slice)``, group_id = group count for the
+    gather points without a cone or slice."""
+    has = (np.asarray(cones.cos) < 1.5) & (slice_id < num_slices)
+    gids = np.nonzero(has)[0]
+    sid = slice_id[gids].astype(np.int64)
+    order = np.argsort(sid, kind="stable")
+    sorted_sid = sid[order]
+    first = np.searchsorted(sorted_sid, sorted_sid, side="left")
+    rank = np.arange(len(gids)) - first
+    # a new group at every slice change and every ``size`` points within a slice
+    new = np.ones(len(gids), bool)
+    if len(gids):
+        new[1:] = (sorted_sid[1:] != sorted_sid[:-1]) | (rank[1:] % size == 0)
+    g_sorted = np.cumsum(new) - 1
+    count = int(g_sorted[-1]) + 1 if len(gids) else 0
+    group_id = np.full(len(slice_id), count, np.int64)
+    group_id[gids[order]] = g_sorted
+    group_slice = np.zeros(count, np.int64)
+    group_slice[g_sorted] = sorted_sid
+    return group_id, group_slice
+
+
+def group_candidates(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
+                     start: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per group of :func:`cone_groups`, its slice's candidates (``start``, ``cand``: :func:`cone_candidates`)
+    that can lie in one of the group's cones, by the same bound on the group's cones: a second,
+    tighter filter, so that each gather point is tested against fewer VPLs. Returns a CSR like
+    :func:`cone_candidates`'s, per group."""
+    count = len(group_slice)
+    g_start = np.zeros(count + 1, np.int64)
+    if count == 0 or len(cand) == 0:
+        return g_start, np.zeros(0, np.uint32)
+    has = group_id < count
+    centre, rho, a, beta, theta = _cone_bounds(A, cones, has, group_id[has], count)
+    c_d = mi.Point3f(*(centre[:, k].astype(np.float32) for k in range(3)))
+    a_d = mi.Vector3f(*(a[:, k].astype(np.float32) for k in range(3)))
+    # float32 rounding: a margin on every bound keeps the filter a superset of the exact test
+    rho_d = mi.Float((rho * (1 + 1e-5) + 1e-6).astype(np.float32))
+    lim_d = mi.Float((beta + theta + 1e-3).astype(np.float32))
+    vp = A.vpls
+
+    def may_hit(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+        c = dr.gather(mi.Point3f, c_d, g)
+        ax = dr.gather(mi.Vector3f, a_d, g)
+        rho_g, lim = dr.gather(mi.Float, rho_d, g), dr.gather(mi.Float, lim_d, g)
+        is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
+        d = dr.select(is_dir, dr.gather(mi.Vector3f, vp.n, j), dr.gather(mi.Point3f, vp.p, j) - c)
+        dist = dr.norm(d)
+        cosang = dr.dot(d, ax) / dr.maximum(dist, 1e-30)
+        spread = dr.select(is_dir, 0.0, dr.asin(dr.clip(rho_g / dr.maximum(dist, 1e-30), 0.0, 1.0)))
+        bound = lim + spread
+        return (dr.acos(dr.clip(cosang, -1.0, 1.0)) <= bound) | (bound >= np.pi) | (~is_dir & (dist <= rho_g))
+
+    hits_g, hits_j = [], []
+    groups = np.arange(count, dtype=np.int64)
+    for g, _, j in cone_pairs(A, cones, groups, group_slice, start, cand, may_hit):
+        hits_g.append(np.asarray(g, np.int64))
+        hits_j.append(np.asarray(j, np.uint32))
+    if not hits_g:
+        return g_start, np.zeros(0, np.uint32)
+    g_all = np.concatenate(hits_g)
+    g_start[1:] = np.cumsum(np.bincount(g_all, minlength=count))
+    return g_start, np.concatenate(hits_j)
+
+
 def vpl_cone_candidates(A: TransportMatrix, vc: LobeCones, slice_id: np.ndarray,
                         num_slices: int) -> tuple[np.ndarray, np.ndarray]:
     """Per slice, the VPLs whose emission-lobe cone can reach one of its gather points (CSR)."""
@@ -208,18 +297,9 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
     start = np.zeros(num_slices + 1, np.int64)
     if not has.any() or A.n == 0:
         return start, np.zeros(0, np.uint32)
-    x = np.asarray(A.gp.si.p, np.float64).T[has]
-    ax = np.asarray(cones.axis, np.float64).T[has]
-    th = np.arccos(np.clip(cosc[has], -1.0, 1.0))
     sid = slice_id[has].astype(np.int64)
     occupied = np.nonzero(np.bincount(sid, minlength=num_slices))[0]
-    centre, rho = _spheres(x, sid, num_slices)
-    a = np.stack([np.bincount(sid, ax[:, k], num_slices) for k in range(3)], 1)
-    a /= np.maximum(np.linalg.norm(a, axis=1), 1e-12)[:, None]
-    beta = np.zeros(num_slices)
-    np.maximum.at(beta, sid, np.arccos(np.clip(np.sum(ax * a[sid], 1), -1.0, 1.0)))
-    theta = np.zeros(num_slices)
-    np.maximum.at(theta, sid, th)
+    centre, rho, a, beta, theta = _cone_bounds(A, cones, has, sid, num_slices)
 
     vp = A.vpls
     y = np.asarray(vp.p, np.float64).T

@@ -1,7 +1,7 @@
 """LightSlice's stages as typed steps (the paper's Figure 2), composed by the ``lightslice`` plugin.
 
     slices   = slice_gather_points(A, max_slice_size)          # 1. matrix slicing: S_i
-    reduced  = sample_slices(A, slices, seed)                  # 2. slice sampling: R (r x n)
+    reduced  = sample_slices(A, slices, seed, neighbors)       # 2. slice sampling: R (r x n)
     lobes    = split_lobes(A, slices, reduced)                 #    near-specular cones (not in the paper)
     initial  = cluster_columns(reduced.R, n_initial, seed)     # 3. initial clustering: C_k^R
     clusters = refine_slices(reduced.R, slices, initial, ...)  # 4. per-slice refinement: C_k^{L_i}
@@ -25,8 +25,10 @@ from lightslice_mi.lightslice.clustering import initial_clusters
 from lightslice_mi.lightslice.lobes import (
     LobeCones,
     cone_candidates,
+    cone_groups,
     cone_sums,
     extra_representatives,
+    group_candidates,
     in_cone,
     in_vpl_cone,
     lobe_cones,
@@ -34,6 +36,7 @@ from lightslice_mi.lightslice.lobes import (
     vpl_cone_candidates,
     vpl_lobe_cones,
 )
+from lightslice_mi.lightslice.planning import use_luminance
 from lightslice_mi.lightslice.refinement import PerSliceClusters, refine_clusters
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
@@ -78,6 +81,9 @@ class LobeSplit:
     slice_ids: np.ndarray
     c_start: np.ndarray | None = None
     cand: np.ndarray | None = None
+    group_id: np.ndarray | None = None  # per gather point: its group of cone gather points
+    g_start: np.ndarray | None = None
+    g_cand: np.ndarray | None = None
     v_start: np.ndarray | None = None
     v_cand: np.ndarray | None = None
     masked: int = 0
@@ -115,10 +121,16 @@ def slice_gather_points(A: TransportMatrix, max_slice_size: int = 0) -> tuple[Sl
     return build_slices(x6, gp.valid, size), size
 
 
-def sample_slices(A: TransportMatrix, slices: Slices, seed: int) -> Reduced:
-    """Step 2: one random gather point per slice; its row of A over all n VPLs is a row of R."""
+def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: int) -> Reduced:
+    """Step 2: one random gather point per slice; its row of A over all n VPLs is a row of R.
+
+    R holds the rows' luminance (C = 1) when the refinement clusters luminance (local matrices of
+    ``num_neighbors`` + 1 >= ``LUMINANCE_MIN_ROWS`` rows), RGB otherwise: a third of the memory, and
+    the initial clustering then compares the same coordinates the refinement splits.
+    """
     reps = sample_representatives(slices, seed)
-    return Reduced(A.rows_tensor(reps, stage="slice_sampling"), reps)
+    k = min(num_neighbors, max(slices.count - 1, 0))
+    return Reduced(A.rows_tensor(reps, stage="slice_sampling", mono=use_luminance(None, k + 1)), reps)
 
 
 def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[Reduced, LobeSplit | None]:
@@ -136,6 +148,9 @@ def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[R
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
         R, split.masked = mask_rows(A, cones, R, reps_np, split.c_start, split.cand)
+        split.group_id, group_slice = cone_groups(cones, split.slice_ids, r)
+        split.g_start, split.g_cand = group_candidates(A, cones, split.group_id, group_slice,
+                                                       split.c_start, split.cand)
     if vc is not None:
         split.v_start, split.v_cand = vpl_cone_candidates(A, vc, split.slice_ids, r)
         R, masked = mask_rows(A, vc, R, reps_np, split.v_start, split.v_cand, pred=split.in_vpl_cone(A))
@@ -217,7 +232,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     lobe_pairs = 0
     if cones is not None:
         with timed(times, "lobes"):
-            lobe_pairs = cone_sums(A, cones, lobes.slice_ids, lobes.c_start, lobes.cand, estimate)
+            lobe_pairs = cone_sums(A, cones, lobes.group_id, lobes.g_start, lobes.g_cand, estimate)
     if in_vc is not None:
         def only_vc(i, j):
             hit = in_vc(i, j)

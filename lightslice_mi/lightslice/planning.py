@@ -20,7 +20,7 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightslice.arrays import check_reduced, for_rows, luminance_at, to_np, u32
+from lightslice_mi.lightslice.arrays import channels, check_reduced, for_rows, luminance_at, to_np, u32
 from lightslice_mi.lightslice.clustering import column_norms
 
 #: Default of ``refine_clusters(min_local_share=...)``.
@@ -29,6 +29,10 @@ DEFAULT_MIN_LOCAL_SHARE = 1e-3
 DEFAULT_BATCH_BYTES = 1_000_000_000
 #: Resident bytes per column of a slice in a batch (full state, local norms, set-up temporaries).
 BATCH_BYTES_PER_COLUMN = 44
+#: Bytes per (slice, column) of the pre-pass's norms and flags that :func:`plan_batches` keeps.
+PREPASS_BYTES_PER_ENTRY = 5
+#: The pre-pass keeps them for the batches up to this size; beyond, every batch computes its own again.
+KEEP_PREPASS_BYTES = 2_000_000_000
 #: Per-slice refinement clusters the luminance of L_i's columns (k+1 coordinates) instead of RGB (3(k+1))
 #: when L_i has at least LUMINANCE_MIN_ROWS rows (with one row every luminance column is the same
 #: direction, and nothing could be split).
@@ -38,10 +42,14 @@ LUMINANCE_MIN_ROWS = 4
 
 @dataclass
 class GlobalColumns:
-    """Quantities of R and of the global clustering shared by all batches."""
+    """Quantities of R and of the global clustering shared by all batches.
 
-    R: mi.TensorXf
-    r: int
+    The local matrices read R only through ``coords``: the rows the slices use, columns in q order
+    (global-cluster order), ``ch`` coordinates each, so that a batch needs neither R itself nor its
+    rows no slice uses (R may be freed once this record exists).
+    """
+
+    r: int                # rows of ``coords`` (the rows the slices use)
     n: int
     gnorm: mi.Float       # ||R_p||, column order
     order: mi.UInt32      # columns sorted by global cluster (stable): position q -> column p
@@ -52,12 +60,20 @@ class GlobalColumns:
     n_pos: int            # columns with ||R_p|| > 0
     rep_init: int         # global clusters with a nonzero weight
     gnorm_sum: float      # sum_p ||R_p|| (float64)
-    n2q: mi.Float | None = None  # (r*n,) ||R_{j,p}||^2 per row j, columns in q order
+    coords: mi.Float      # (r*n*ch,) L coordinates: index (j*n + q)*ch + c
     ch: int = 3           # coordinates per row of a local column: 3 (RGB) or 1 (luminance)
 
 
-def prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False) -> GlobalColumns:
+def prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False,
+                   used_rows: np.ndarray | None = None) -> GlobalColumns:
+    """The shared record for refining the columns of R from the clusters ``assign``.
+
+    ``used_rows``: the rows of R that the local matrices use (default: all); the record's row j is
+    R's row ``used_rows[j]``. An R of luminance (C = 1) has one coordinate per row whatever
+    ``luminance`` says; an RGB R has three, or their luminance with ``luminance``.
+    """
     r, n = check_reduced(R)
+    C = channels(R)
     assign = mi.UInt32(assign)
     if dr.width(assign) != n:
         raise LightsliceError(f"clustering: assign has {dr.width(assign)} entries, R has n = {n} columns")
@@ -75,35 +91,38 @@ def prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False) -
     dr.eval(order, gq, gnorm_q)
     gn = to_np(gnorm)
     gw = np.bincount(a_np, weights=gn.astype(np.float64), minlength=cG)
-    # per-row squared norms of every column, in q order: ||L_p^i||^2 is a sum of k+1 of them
-    lane = dr.arange(mi.UInt32, r * n)
-    j = lane // n
-    base = (j * n + dr.gather(mi.UInt32, order, lane - j * n)) * 3
-    n2q = mi.Float(0.0)
-    if luminance:
-        n2q = dr.square(luminance_at(R.array, base))
+    used = np.arange(r) if used_rows is None else np.asarray(used_rows, np.int64)
+    ch = 3 if C == 3 and not luminance else 1
+    ru = len(used)
+    lane = dr.arange(mi.UInt32, ru * n * ch)
+    e = lane // ch
+    j = e // n
+    base = (dr.gather(mi.UInt32, u32(used), j) * n + dr.gather(mi.UInt32, order, e - j * n)) * C
+    if C == 3 and ch == 1:
+        coords = luminance_at(R.array, base)
     else:
-        for ch in range(3):
-            v = dr.gather(mi.Float, R.array, base + ch)
-            n2q = dr.fma(v, v, n2q)
-    dr.eval(n2q)
-    return GlobalColumns(R, r, n, gnorm, order, g_start, cG, gq, gnorm_q, int((gn > 0).sum()),
-                         int((gw > 0).sum()), float(gw.sum()), n2q, 1 if luminance else 3)
+        coords = dr.gather(mi.Float, R.array, base + (lane - e * ch))
+    dr.eval(coords)
+    return GlobalColumns(ru, n, gnorm, order, g_start, cG, gq, gnorm_q, int((gn > 0).sum()),
+                         int((gw > 0).sum()), float(gw.sum()), coords, ch)
 
 
 def local_norms(gl: GlobalColumns, rows_b: np.ndarray) -> mi.Float:
     """||L_p^i|| for every (slice i of the batch, position q): the square root of the sum of the
-    per-row squared norms of its k+1 rows (float64 accumulation, stored as float32)."""
+    squared coordinates of its k+1 rows (float64 accumulation, stored as float32)."""
     B, nr = rows_b.shape
-    n = gl.n
+    n, ch = gl.n, gl.ch
     rows_dr = u32(rows_b.reshape(-1))
     lane = dr.arange(mi.UInt32, B * n)
     i_l = lane // n
     q_l = lane - i_l * n
 
     def body(k, acc):
-        row = dr.gather(mi.UInt32, rows_dr, i_l * nr + k)
-        return (acc + mi.Float64(dr.gather(mi.Float, gl.n2q, row * n + q_l)),)
+        base = (dr.gather(mi.UInt32, rows_dr, i_l * nr + k) * n + q_l) * ch
+        for c in range(ch):
+            v = mi.Float64(dr.gather(mi.Float, gl.coords, base + c))
+            acc = dr.fma(v, v, acc)
+        return (acc,)
 
     (n2,) = for_rows(nr, (dr.zeros(mi.Float64, B * n),), body)
     w = mi.Float(dr.sqrt(n2))
@@ -143,16 +162,16 @@ def plan_batches(gl: GlobalColumns, rows: np.ndarray, min_share: float, budget_b
     slice then costs ``BATCH_BYTES_PER_COLUMN`` per column (full state, local norms and set-up
     temporaries, as measured: docs/design.md) plus
     (8 ceil((dim+2)/2) + 12) bytes per splittable column (the compact state). The pre-pass keeps
-    its norms and flags (5 bytes per entry of R's r x n, a fraction of R itself) so that no batch
-    computes them again: returns ``(batches, pre)`` with ``pre(a, b)`` -> (norms, flags) of slices
-    a..b-1.
+    its norms and flags (``PREPASS_BYTES_PER_ENTRY`` per (slice, column), up to ``KEEP_PREPASS_BYTES``)
+    so that no batch computes them again: returns ``(batches, pre)`` with ``pre(a, b)`` -> (norms,
+    flags) of slices a..b-1, or None where they were not kept.
     """
     nsl, nr = rows.shape
     n = gl.n
     npk = (gl.ch * nr + 2) // 2
     chunk = int(max(1, min(nsl, 400_000_000 // (12 * n))))
     E = np.zeros(nsl, np.int64)
-    keep = nsl * n < 2**32
+    keep = nsl * n < 2**32 and keeps_prepass(nsl, n)
     w_all = dr.empty(mi.Float, nsl * n) if keep and chunk < nsl else None
     f_all = dr.empty(mi.Bool, nsl * n) if w_all is not None else None
     w = flag = None
@@ -189,6 +208,11 @@ def plan_batches(gl: GlobalColumns, rows: np.ndarray, min_share: float, budget_b
         return wb, fb
 
     return out, pre
+
+
+def keeps_prepass(slices: int, n: int) -> bool:
+    """Whether :func:`plan_batches` keeps the pre-pass's norms and flags of ``slices`` x ``n`` entries."""
+    return PREPASS_BYTES_PER_ENTRY * slices * n <= KEEP_PREPASS_BYTES
 
 
 def use_luminance(luminance: bool | None, local_rows: int) -> bool:

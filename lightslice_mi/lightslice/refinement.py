@@ -31,7 +31,7 @@ import numpy as np
 
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightslice.arrays import check_reduced, f32, luminance_at, to_np, u32
+from lightslice_mi.lightslice.arrays import check_reduced, f32, to_np, u32
 from lightslice_mi.lightslice.planning import (
     DEFAULT_BATCH_BYTES,
     DEFAULT_MIN_LOCAL_SHARE,
@@ -194,18 +194,13 @@ class Batch:
         self.cq = idx - ci * n
         self.cw = dr.gather(mi.Float, w_iq, idx)
         self.sp = dr.arange(mi.UInt32, E)
-        R_arr = self.gl.R.array
+        X, ch = self.gl.coords, self.gl.ch
 
-        ch = self.gl.ch
-
-        def coord(ce, pe, we, d):
+        def coord(ce, qe, we, d):
             """Float d of the packed entry: L_d (d < dim), ||L|| (d == dim), 0 beyond."""
             dc = dr.minimum(d, dim - 1)
             row = dr.gather(mi.UInt32, self.rl_dr, ce * nr + dc // ch)
-            if ch == 3:
-                v = dr.gather(mi.Float, R_arr, (row * n + pe) * 3 + dc % 3, d < dim)
-            else:
-                v = luminance_at(R_arr, (row * n + pe) * 3, d < dim)
+            v = dr.gather(mi.Float, X, (row * n + qe) * ch + dc % ch, d < dim)
             return dr.select(d == dim, we, dr.select(d < dim, v, 0.0))
 
         def pack(lo, hi):
@@ -214,19 +209,18 @@ class Batch:
 
         if cP.split:
             # one lane per entry computes all its words: the index gathers are shared
-            pe = dr.gather(mi.UInt32, self.gl.order, self.cq)  # column index p
             for m in range(cP.npk):
                 d0, d1 = mi.UInt32(2 * m), mi.UInt32(2 * m + 1)
-                cP.words.append(pack(coord(ci, pe, self.cw, d0), coord(ci, pe, self.cw, d1)))
+                cP.words.append(pack(coord(ci, self.cq, self.cw, d0), coord(ci, self.cq, self.cw, d1)))
             dr.eval(cP.words)
         else:
             lane = dr.arange(mi.UInt32, E * cP.npk)
             m = lane // cP.E_op
             e = lane - m * cP.E_op
             ce = dr.gather(mi.UInt32, ci, e)
-            pe = dr.gather(mi.UInt32, self.gl.order, dr.gather(mi.UInt32, self.cq, e))
+            qe = dr.gather(mi.UInt32, self.cq, e)
             we = dr.gather(mi.Float, self.cw, e)
-            cP.flat = pack(coord(ce, pe, we, 2 * m), coord(ce, pe, we, 2 * m + 1))
+            cP.flat = pack(coord(ce, qe, we, 2 * m), coord(ce, qe, we, 2 * m + 1))
             dr.eval(cP.flat)
         dr.eval(self.cq, self.cw, self.sp)
         counts = to_np(dr.block_sum(mi.UInt32(flag), n)).astype(np.int64)
@@ -523,7 +517,10 @@ def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: 
     :func:`refine_clusters` and MRCS's global split and representatives."""
     t0 = time.perf_counter()
     stats = new_stats()
-    gl = prepare_global(R, assign, luminance)
+    # the local matrices need only the rows the slices use (MRCS's representatives: none of them)
+    used = np.unique(rows)
+    rows = np.searchsorted(used, rows)
+    gl = prepare_global(R, assign, luminance, used)
     stats["t_prepare"] = time.perf_counter() - t0
     nsl = rows.shape[0]
     c_alloc = max(1, min(max(int(budget), gl.rep_init), gl.n_pos))
@@ -592,7 +589,7 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
     are still exact). Set both to 0 for the exact algorithm.
 
     Args:
-        R: reduced matrix (r, n, 3).
+        R: reduced matrix (r, n, C), C = 1 (luminance) or 3 (RGB).
         neighbors: (r, k) int array of neighbour slices
             (see :func:`lightslice_mi.lightslice.slicing.neighbors`).
         assign: (n,) global cluster ids 0..c-1 (from :func:`initial_clusters`).
