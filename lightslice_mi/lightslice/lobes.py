@@ -70,6 +70,8 @@ CHUNK = 1 << 22
 GROUP_TESTS = 1 << 31
 #: Gather points per group of the cone sums' second candidate filter (docs/design.md, "Cone groups").
 CONE_GROUP = 16
+#: Group x slice-candidate tests per batch of :func:`grouped_cone_sums` (its lists: <= 4 bytes each).
+GROUP_LIST_TESTS = 1 << 27
 
 
 @dataclass
@@ -213,17 +215,20 @@ def cone_groups(cones: LobeCones, slice_id: np.ndarray, num_slices: int,
 
 
 def group_candidates(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
-                     start: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per group of :func:`cone_groups`, its slice's candidates (``start``, ``cand``: :func:`cone_candidates`)
-    that can lie in one of the group's cones, by the same bound on the group's cones: a second,
-    tighter filter, so that each gather point is tested against fewer VPLs. Returns a CSR like
-    :func:`cone_candidates`'s, per group."""
-    count = len(group_slice)
+                     start: np.ndarray, cand: np.ndarray, first: int = 0,
+                     last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per group ``first`` .. ``last`` - 1 of :func:`cone_groups`, its slice's candidates (``start``,
+    ``cand``: :func:`cone_candidates`) that can lie in one of the group's cones, by the same bound on
+    the group's cones: a second, tighter filter, so that each gather point is tested against fewer
+    VPLs. Returns a CSR like :func:`cone_candidates`'s, indexed by group - ``first``."""
+    last = len(group_slice) if last is None else int(last)
+    count = last - first
     g_start = np.zeros(count + 1, np.int64)
-    if count == 0 or len(cand) == 0:
+    if count <= 0 or len(cand) == 0:
         return g_start, np.zeros(0, np.uint32)
-    has = group_id < count
-    centre, rho, a, beta, theta = _cone_bounds(A, cones, has, group_id[has], count)
+    group_slice = group_slice[first:last]
+    has = (group_id >= first) & (group_id < last)
+    centre, rho, a, beta, theta = _cone_bounds(A, cones, has, group_id[has] - first, count)
     c_d = mi.Point3f(*(centre[:, k].astype(np.float32) for k in range(3)))
     a_d = mi.Vector3f(*(a[:, k].astype(np.float32) for k in range(3)))
     # float32 rounding: a margin on every bound keeps the filter a superset of the exact test
@@ -361,6 +366,28 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: n
             g = g + dr.opaque(mi.UInt32, g0)
             dr.eval(g, i, j)
             yield g, i, j
+
+
+def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
+                      start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes") -> int:
+    """:func:`cone_sums` over the groups of :func:`cone_groups`, with each group's candidates from
+    :func:`group_candidates`, in batches of groups of at most ``GROUP_LIST_TESTS`` group tests, so
+    the lists held at once stay bounded whatever the image size; returns the pair count."""
+    count = len(group_slice)
+    if count == 0 or len(cand) == 0:
+        return 0
+    tests = np.concatenate([[0], np.cumsum(start[group_slice + 1] - start[group_slice])])
+    pairs, b0 = 0, 0
+    while b0 < count:
+        b1 = int(np.searchsorted(tests, tests[b0] + GROUP_LIST_TESTS, side="right")) - 1
+        b1 = min(count, max(b1, b0 + 1))
+        g_start, g_cand = group_candidates(A, cones, group_id, group_slice, start, cand, b0, b1)
+        inside = (group_id >= b0) & (group_id < b1)
+        local = np.where(inside, group_id - b0, b1 - b0)
+        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=np.nonzero(inside)[0])
+        del g_start, g_cand
+        b0 = b1
+    return pairs
 
 
 def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start: np.ndarray,

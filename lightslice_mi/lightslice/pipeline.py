@@ -28,7 +28,7 @@ from lightslice_mi.lightslice.lobes import (
     cone_groups,
     cone_sums,
     extra_representatives,
-    group_candidates,
+    grouped_cone_sums,
     in_cone,
     in_vpl_cone,
     lobe_cones,
@@ -82,8 +82,7 @@ class LobeSplit:
     c_start: np.ndarray | None = None
     cand: np.ndarray | None = None
     group_id: np.ndarray | None = None  # per gather point: its group of cone gather points
-    g_start: np.ndarray | None = None
-    g_cand: np.ndarray | None = None
+    group_slice: np.ndarray | None = None
     v_start: np.ndarray | None = None
     v_cand: np.ndarray | None = None
     masked: int = 0
@@ -148,9 +147,7 @@ def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[R
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
         R, split.masked = mask_rows(A, cones, R, reps_np, split.c_start, split.cand)
-        split.group_id, group_slice = cone_groups(cones, split.slice_ids, r)
-        split.g_start, split.g_cand = group_candidates(A, cones, split.group_id, group_slice,
-                                                       split.c_start, split.cand)
+        split.group_id, split.group_slice = cone_groups(cones, split.slice_ids, r)
     if vc is not None:
         split.v_start, split.v_cand = vpl_cone_candidates(A, vc, split.slice_ids, r)
         R, masked = mask_rows(A, vc, R, reps_np, split.v_start, split.v_cand, pred=split.in_vpl_cone(A))
@@ -232,7 +229,8 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     lobe_pairs = 0
     if cones is not None:
         with timed(times, "lobes"):
-            lobe_pairs = cone_sums(A, cones, lobes.group_id, lobes.g_start, lobes.g_cand, estimate)
+            lobe_pairs = grouped_cone_sums(A, cones, lobes.group_id, lobes.group_slice, lobes.c_start,
+                                           lobes.cand, estimate)
     if in_vc is not None:
         def only_vc(i, j):
             hit = in_vc(i, j)
