@@ -116,7 +116,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         r = min(m, 2 * -(-m // slice_size(m, self.max_slice_size)))
         ch = 1 if use_luminance(None, min(self.neighbors, r - 1) + 1) else 3
         rows = r * n * ch * CHANNEL_BYTES
-        # batch state, the local matrices' coordinates, the pre-pass's norms and flags (if kept)
+        # batch state; per (slice, column): the local matrices' coordinates, the pre-pass's norms and
+        # flags (if kept) and a batch's own local norms (4 bytes)
         prepass = PREPASS_BYTES_PER_ENTRY if keeps_prepass(r, n) else 0
         refinement = (min(DEFAULT_BATCH_BYTES, r * n * BATCH_BYTES_PER_COLUMN)
                       + (ch * CHANNEL_BYTES + prepass + 4) * r * n)

@@ -2,8 +2,9 @@
 
 L_i is the local matrix of slice S_i: rows {i} U neighbours(i) of R, so a column L_p^i has 3(k+1)
 entries (k+1 in luminance mode). :func:`prepare_global` sorts the columns by global cluster C_k^R
-(the refinement's starting partition) and keeps per-row squared norms, so that ||L_p^i|| of any slice
-is a sum of k+1 of them (:func:`local_norms`).
+(the refinement's starting partition) and copies the coordinates of the rows the slices use in that
+order, so that the batches need neither R nor anything else of it; ||L_p^i|| of any slice comes from
+the k+1 rows' coordinates (:func:`local_norms`).
 
 Columns with L_p^i = 0 carry no cost in slice i and cannot be split off usefully; ``min_local_share``
 optionally treats the locally faintest columns (holding that share of sum ||L_p^i||) the same way
