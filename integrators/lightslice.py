@@ -20,6 +20,7 @@ from lightslice_mi.lightslice.pipeline import (
     cluster_columns,
     reconstruct,
     refine_slices,
+    rows_in_luminance,
     sample_slices,
     slice_gather_points,
     slice_size,
@@ -30,7 +31,6 @@ from lightslice_mi.lightslice.planning import (
     DEFAULT_BATCH_BYTES,
     PREPASS_BYTES_PER_ENTRY,
     keeps_prepass,
-    use_luminance,
 )
 from lightslice_mi.lightslice.refinement import PerSliceClusters
 from lightslice_mi.lightslice.slicing import Slices
@@ -114,7 +114,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def memory_parts(self, m: int, n: int) -> dict[str, float]:
         # a kd-tree leaf holds between half and all of the slice size: at most 2 m / size slices
         r = min(m, 2 * -(-m // slice_size(m, self.max_slice_size)))
-        ch = 1 if use_luminance(None, min(self.neighbors, r - 1) + 1) else 3
+        ch = 1 if rows_in_luminance(r, self.neighbors) else 3
         rows = r * n * ch * CHANNEL_BYTES
         # batch state; per (slice, column): the local matrices' coordinates, the pre-pass's norms and
         # flags (if kept) and a batch's own local norms (4 bytes)

@@ -214,21 +214,17 @@ def cone_groups(cones: LobeCones, slice_id: np.ndarray, num_slices: int,
     return group_id, group_slice
 
 
-def group_candidates(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
-                     start: np.ndarray, cand: np.ndarray, first: int = 0,
-                     last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per group ``first`` .. ``last`` - 1 of :func:`cone_groups`, its slice's candidates (``start``,
-    ``cand``: :func:`cone_candidates`) that can lie in one of the group's cones, by the same bound on
-    the group's cones: a second, tighter filter, so that each gather point is tested against fewer
-    VPLs. Returns a CSR like :func:`cone_candidates`'s, indexed by group - ``first``."""
-    last = len(group_slice) if last is None else int(last)
-    count = last - first
+def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray, start: np.ndarray,
+                     cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per group of :func:`cone_groups` (``bounds``: its :func:`_cone_bounds`, ``group_slice``: its
+    slice), the slice's candidates (``start``, ``cand``: :func:`cone_candidates`) that can lie in one
+    of the group's cones, by the same bound on the group's cones: a second, tighter filter, so that
+    each gather point is tested against fewer VPLs. Returns a CSR like :func:`cone_candidates`'s."""
+    count = len(group_slice)
     g_start = np.zeros(count + 1, np.int64)
-    if count <= 0 or len(cand) == 0:
+    if count == 0 or len(cand) == 0:
         return g_start, np.zeros(0, np.uint32)
-    group_slice = group_slice[first:last]
-    has = (group_id >= first) & (group_id < last)
-    centre, rho, a, beta, theta = _cone_bounds(A, cones, has, group_id[has] - first, count)
+    centre, rho, a, beta, theta = bounds
     c_d = mi.Point3f(*(centre[:, k].astype(np.float32) for k in range(3)))
     a_d = mi.Vector3f(*(a[:, k].astype(np.float32) for k in range(3)))
     # float32 rounding: a margin on every bound keeps the filter a superset of the exact test
@@ -250,7 +246,7 @@ def group_candidates(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray,
 
     hits_g, hits_j = [], []
     groups = np.arange(count, dtype=np.int64)
-    for g, _, j in cone_pairs(A, cones, groups, group_slice, start, cand, may_hit):
+    for g, _, j in cone_pairs(A, None, groups, group_slice, start, cand, may_hit):
         hits_g.append(np.asarray(g, np.int64))
         hits_j.append(np.asarray(j, np.uint32))
     if not hits_g:
@@ -325,7 +321,7 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
     return start, np.concatenate(lists).astype(np.uint32)
 
 
-def cone_pairs(A: TransportMatrix, cones: LobeCones, gids: np.ndarray, gslice: np.ndarray,
+def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gslice: np.ndarray,
                start: np.ndarray, cand: np.ndarray, pred=None
                ) -> Iterator[tuple[mi.UInt32, mi.UInt32, mi.UInt32]]:
     """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
@@ -376,15 +372,23 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
     count = len(group_slice)
     if count == 0 or len(cand) == 0:
         return 0
+    has = group_id < count
+    bounds = _cone_bounds(A, cones, has, group_id[has], count)
+    # the cone gather points by group (index order within a group), so a batch is a range of them
+    members = np.nonzero(has)[0]
+    members = members[np.argsort(group_id[members], kind="stable")]
+    first = np.searchsorted(group_id[members], np.arange(count + 1))
     tests = np.concatenate([[0], np.cumsum(start[group_slice + 1] - start[group_slice])])
     pairs, b0 = 0, 0
     while b0 < count:
         b1 = int(np.searchsorted(tests, tests[b0] + GROUP_LIST_TESTS, side="right")) - 1
         b1 = min(count, max(b1, b0 + 1))
-        g_start, g_cand = group_candidates(A, cones, group_id, group_slice, start, cand, b0, b1)
-        inside = (group_id >= b0) & (group_id < b1)
-        local = np.where(inside, group_id - b0, b1 - b0)
-        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=np.nonzero(inside)[0])
+        g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), group_slice[b0:b1],
+                                           start, cand)
+        gids = np.sort(members[first[b0]:first[b1]])
+        local = np.full(len(group_id), b1 - b0, np.int64)
+        local[gids] = group_id[gids] - b0
+        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids)
         del g_start, g_cand
         b0 = b1
     return pairs

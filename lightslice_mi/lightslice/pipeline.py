@@ -120,6 +120,16 @@ def slice_gather_points(A: TransportMatrix, max_slice_size: int = 0) -> tuple[Sl
     return build_slices(x6, gp.valid, size), size
 
 
+def neighbor_count(r: int, num_neighbors: int) -> int:
+    """k: the neighbouring slices in every local matrix L_i (at most the r - 1 other slices)."""
+    return min(num_neighbors, max(r - 1, 0))
+
+
+def rows_in_luminance(r: int, num_neighbors: int) -> bool:
+    """Whether R holds luminance: when the refinement clusters luminance (L_i of k + 1 rows)."""
+    return use_luminance(None, neighbor_count(r, num_neighbors) + 1)
+
+
 def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: int) -> Reduced:
     """Step 2: one random gather point per slice; its row of A over all n VPLs is a row of R.
 
@@ -128,8 +138,8 @@ def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: 
     the initial clustering then compares the same coordinates the refinement splits.
     """
     reps = sample_representatives(slices, seed)
-    k = min(num_neighbors, max(slices.count - 1, 0))
-    return Reduced(A.rows_tensor(reps, stage="slice_sampling", mono=use_luminance(None, k + 1)), reps)
+    mono = rows_in_luminance(slices.count, num_neighbors)
+    return Reduced(A.rows_tensor(reps, stage="slice_sampling", mono=mono), reps)
 
 
 def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[Reduced, LobeSplit | None]:
@@ -166,7 +176,7 @@ def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, colum
     """Step 4: per slice, split C_k^R on L_i (its rows and its neighbours') up to ``columns`` clusters,
     with ``num_reps`` representatives each; returns the clusters and the neighbour count used."""
     r = slices.count
-    k = min(num_neighbors, max(r - 1, 0))
+    k = neighbor_count(r, num_neighbors)
     nb = neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
     return refine_clusters(R, nb, initial.assign, columns, seed, num_reps=num_reps,
                            local_share=local_share), k
