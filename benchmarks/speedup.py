@@ -88,8 +88,8 @@ def run_scene(rel: str, res: tuple[int, int], spp: int, nv: int) -> dict:
         "refinement_s": tm["refinement"], "reconstruction_s": tm["reconstruction"],
         "lobes_s": tm.get("lobes", 0.0), "lobe_setup_s": tm.get("lobe_setup", 0.0),
         "lobe_gather_points": st.get("lobe_gather_points", 0),
-        "lobe_elements": st.get("lobe_elements", 0), "glossy_samples_s": tm.get("glossy_samples", 0.0),
-        "glossy_sample_rays": st.get("glossy_samples_rays", 0),
+        "lobe_elements": st.get("lobe_elements", 0), "glossy_resampling_s": tm.get("glossy_resampling", 0.0),
+        "glossy_resampling_rays": st.get("glossy_resampling_rays", 0),
         "tracing_share_stages": st["tracing_share"],
         "raw_Mrays_s": raw_rate / 1e6, "tracing_share_raw": st["shadow_rays"] / raw_rate / t_ls,
     }
@@ -127,8 +127,8 @@ def main(argv: list[str] | None = None) -> None:
             ("initial_clustering_s", "init. clustering (s)"), ("refinement_s", "refinement (s)"),
             ("reconstruction_s", "reconstruction (s)"), ("lobe_setup_s", "lobe setup (s)"),
             ("lobes_s", "lobe sums (s)"), ("lobe_gather_points", "lobe gather points"),
-            ("lobe_elements", "lobe elements"), ("glossy_samples_s", "glossy samples (s)"),
-            ("glossy_sample_rays", "glossy sample rays"),
+            ("lobe_elements", "lobe elements"), ("glossy_resampling_s", "glossy resampling (s)"),
+            ("glossy_resampling_rays", "glossy resampling rays"),
             ("tracing_share_stages", "ray-tracing share (stages)"),
             ("tracing_share_raw", "ray-tracing share (raw ray_test)")]
     table = md_table(rows, cols)

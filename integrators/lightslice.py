@@ -33,6 +33,7 @@ from lightslice_mi.lightslice.planning import (
     keeps_prepass,
 )
 from lightslice_mi.lightslice.refinement import PerSliceClusters
+from lightslice_mi.lightslice.resampling import Resampling
 from lightslice_mi.lightslice.slicing import Slices
 
 
@@ -50,8 +51,11 @@ class LightSliceIntegrator(ManyLightsIntegrator):
              0.0, 1.0, high_open=True),
         Prop("lobes", bool, True, "Sum the VPLs inside near-specular lobes of gather points, and the\n"
              "gather points inside those of VPLs, exactly (see above); false = the paper's pipeline."),
-        Prop("glossy_samples", int, 4, "Representatives per cluster averaged by glossy gather points\n"
-             "without a lobe cone (see above); 1 = one, as in the paper.", 1, 64),
+        Prop("glossy_samples", int, 1, "Shadow rays per cluster of glossy gather points without a lobe\n"
+             "cone: independent choices, averaged (see above).", 1, 64),
+        Prop("glossy_candidates", int, 8, "Candidates per choice among which a glossy gather point picks\n"
+             "by its own unshadowed contribution (resampling, see above); 1 = the slice's shared\n"
+             "representative, as in the paper.", 1, 64),
     )
     __doc__ = r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
 
@@ -148,15 +152,15 @@ class LightSliceIntegrator(ManyLightsIntegrator):
                 reduced, lobes = split_lobes(A, slices, reduced)
         with timed(times, "initial_clustering", A.progress):
             initial = cluster_columns(reduced.R, int(round(self.initial_fraction * self.columns)), seed)
-        # glossy gather points without a lobe cone average K = glossy_samples representatives per cluster
+        # glossy gather points without a lobe cone resample K choices of M candidates per cluster
         glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
-        K = self.glossy_samples if len(glossy) else 1
+        res = Resampling(self.glossy_samples, self.glossy_candidates) if len(glossy) else Resampling()
         release_memory()  # the refinement's batches and the reconstruction reuse nothing of the above
         with timed(times, "refinement", A.progress):
             clusters, k = refine_slices(reduced.R, slices, initial, self.columns, self.neighbors, seed,
-                                        gp.spp * K, self.local_share)
+                                        gp.spp * res.draws, self.local_share)
         release_memory()
-        estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, K, lobes, times)
+        estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times)
 
         r = slices.count
         stats.update(
@@ -165,10 +169,11 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             max_slice_size=max_size, neighbors=k, initial_fraction=self.initial_fraction,
             lobe_gather_points=lobes.cones.count if lobes is not None and lobes.cones is not None else 0,
             lobe_elements=lobe_pairs, lobe_masked=lobes.masked if lobes is not None else 0,
-            glossy_gather_points=int(len(glossy)) if K > 1 else 0, glossy_samples=K,
+            glossy_gather_points=int(len(glossy)) if res.active else 0, glossy_samples=res.K,
+            glossy_candidates=res.M,
             clustering=clusters.stats,
         )
-        self.last_result = LightSliceResult(slices, reduced, initial, clusters, lobes, glossy, K)
+        self.last_result = LightSliceResult(slices, reduced, initial, clusters, lobes, glossy, res)
         return estimate
 
     # results of the last render, for pictures and notebooks

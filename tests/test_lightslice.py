@@ -69,7 +69,8 @@ def test_stats_and_pictures(cbox_path):
 @pytest.mark.parametrize("prop, value", [("columns", 0), ("max_slice_size", -1), ("neighbors", -1),
                                          ("initial_fraction", 0.0), ("initial_fraction", 1.5),
                                          ("local_share", 1.0), ("local_share", -0.1), ("lobes", 1),
-                                         ("glossy_samples", 0), ("glossy_samples", 65)])
+                                         ("glossy_samples", 0), ("glossy_samples", 65),
+                                         ("glossy_candidates", 0), ("glossy_candidates", 65)])
 def test_bad_properties(prop, value):
     from lightslice_mi import LightsliceError
     from lightslice_mi.scene import make_integrator

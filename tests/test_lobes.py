@@ -111,8 +111,8 @@ def test_lobes_lower_glossy_error():
 
 
 def test_near_full_budget_glossy_is_close_to_reference():
-    # One column short of n on a glossy scene: the cone sums, the masked R and the K representatives
-    # of the glossy gather points (their slots and 1/K weights) together stay unbiased and beat the
+    # One column short of n on a glossy scene: the cone sums, the masked R and the glossy gather
+    # points' K resampled choices (their slots and 1/K weights) together stay unbiased and beat the
     # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster.)
     scene = load(STAIRCASE, 32, 18, 2, max_depth=8)
     # clamp 0.01 of the gather points' box: with only 800 VPLs a shorter clamp's 1/d^2 spikes make the
@@ -125,8 +125,10 @@ def test_near_full_budget_glossy_is_close_to_reference():
                             "vpl_candidates": 1}, seed=3)
     img, integ = render(scene, {"type": "lightslice", "glossy_samples": 3, **common}, seed=3)
     st = integ.last_stats
-    assert st["glossy_gather_points"] > 0 and st["glossy_samples_rays"] > 0 and st["lobe_gather_points"] > 0
-    paper, _ = render(scene, {"type": "lightslice", "glossy_samples": 1, "lobes": False, **common}, seed=3)
+    assert st["glossy_gather_points"] > 0 and st["glossy_resampling_rays"] > 0
+    assert st["lobe_gather_points"] > 0
+    paper, _ = render(scene, {"type": "lightslice", "glossy_samples": 1, "glossy_candidates": 1,
+                               "lobes": False, **common}, seed=3)
     err, err_paper = metrics.avg_relative_error(img, ref), metrics.avg_relative_error(paper, ref)
     assert err < 0.025 and err < err_paper, (err, err_paper)
     assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.01

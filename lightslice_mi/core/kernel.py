@@ -39,6 +39,8 @@ DEFAULT_CHUNK = 1 << 23
 MIN_TILE_ROWS = 256
 
 PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
+#: (row, slot) -> (weighted value, mask): a stage's own evaluation of its slots (see ``accumulate``).
+EvalFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.Spectrum, mi.Bool]]
 
 
 @dataclass
@@ -76,6 +78,30 @@ def coherent_order(spp: int, group: np.ndarray | None = None, keep: np.ndarray |
     if keep is not None:
         idx, key = idx[keep], key[keep]
     return mi.UInt32(idx[np.argsort(key, kind="stable")].astype(np.uint32))
+
+
+class Row(NamedTuple):
+    """Gather points i as :meth:`TransportMatrix.element_at` needs them (:meth:`TransportMatrix.row`)."""
+
+    i: mi.UInt32
+    active: mi.Bool
+    it: mi.SurfaceInteraction3f  # position and geometric normal: the shadow ray's origin
+    beta: mi.Spectrum
+    depth: mi.UInt32
+    lambert: mi.Bool
+    f0: mi.Spectrum  # Lambertian rows: f(w_i, n) |cos| at the normal
+    ns: mi.Vector3f  # Lambertian rows: the shading normal on the side of w_i
+    si: mi.SurfaceInteraction3f  # other rows: the full interaction for the BSDF call
+    bsdf: mi.BSDFPtr
+
+
+class ShadowRay(NamedTuple):
+    """The shadow ray of an element: towards ``p``, or along ``w`` where ``is_dir``."""
+
+    p: mi.Point3f
+    w: mi.Vector3f
+    is_dir: mi.Bool
+    active: mi.Bool
 
 
 class Tile(NamedTuple):
@@ -134,28 +160,44 @@ class TransportMatrix:
         return self.vpls.count
 
     # ------------------------------------------------------------------------------------------
-    def element(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True,
-                visibility: bool = True) -> mi.Spectrum:
-        """A(i, j) for index arrays i, j (symbolic; nothing is evaluated here).
-
-        ``visibility=False`` drops V (used by lightcuts' bounds).
-        """
-        gp, vp = self.gp, self.vpls
+    def row(self, i: mi.UInt32, active: mi.Bool | bool = True) -> Row:
+        """What A(i, .) needs of gather points ``i`` (gathered once for any number of columns)."""
+        gp = self.gp
         active = mi.Bool(active) & dr.gather(mi.Bool, gp.valid, i, active)
         # A light interaction (position + geometric normal) is all the shadow ray needs; the full
         # SurfaceInteraction is only gathered for non-Lambertian gather points (BSDF call).
         it = dr.zeros(mi.SurfaceInteraction3f)
         it.p = dr.gather(mi.Point3f, gp.si.p, i, active)
         it.n = dr.gather(mi.Normal3f, gp.si.n, i, active)
-        beta = dr.gather(mi.Spectrum, gp.throughput, i, active)
-        g_depth = dr.gather(mi.UInt32, gp.depth, i, active)
+        lambert = dr.gather(mi.Bool, gp.lambert, i, active)
+        lam, exact = active & lambert, active & ~lambert
+        return Row(i, active, it, dr.gather(mi.Spectrum, gp.throughput, i, active),
+                   dr.gather(mi.UInt32, gp.depth, i, active), lambert,
+                   dr.gather(mi.Spectrum, gp.f0, i, lam), dr.gather(mi.Vector3f, self._gp_ns, i, lam),
+                   dr.gather(mi.SurfaceInteraction3f, gp.si, i, exact),
+                   dr.gather(mi.BSDFPtr, gp.bsdf, i, exact))
 
+    def element(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True,
+                visibility: bool = True) -> mi.Spectrum:
+        """A(i, j) for index arrays i, j (symbolic; nothing is evaluated here).
+
+        ``visibility=False`` drops V (used by lightcuts' bounds).
+        """
+        return self.element_at(self.row(i, active), j, True, visibility)[0]
+
+    def element_at(self, row: Row, j: mi.UInt32, active: mi.Bool | bool = True,
+                   visibility: bool = True) -> tuple[mi.Spectrum, ShadowRay]:
+        """A(i, j) for the gather points of ``row`` (:meth:`row`) and columns j, and the shadow ray
+        V(i, j) needs (traced here unless ``visibility=False``: :meth:`visible` traces it later)."""
+        vp = self.vpls
+        active = row.active & active
+        it = row.it
         kind = dr.gather(mi.UInt32, vp.kind, j, active)
         p = dr.gather(mi.Point3f, vp.p, j, active)
         nv = dr.gather(mi.Vector3f, vp.n, j, active)
         intensity = dr.gather(mi.Spectrum, vp.intensity, j, active)
         v_depth = dr.gather(mi.UInt32, vp.depth, j, active)
-        active &= (v_depth + g_depth + 2) <= self.max_depth
+        active &= (v_depth + row.depth + 2) <= self.max_depth
 
         is_dir = kind == VPLKind.DIRECTIONAL
         d = p - it.p
@@ -175,12 +217,17 @@ class TransportMatrix:
         if self.has_point:
             emit = dr.select(is_point, emit * self._point_emission(it, j, is_point), emit)
         active &= dr.any(emit > 0.0)
-        f = self._gather_bsdf(i, w, active)
-        value = beta * f * emit * geom
-        active &= dr.any(value > 0.0)
+        f = self._gather_bsdf(row, w, active)
+        value = beta_f = row.beta * f * emit * geom
+        active &= dr.any(beta_f > 0.0)
+        ray = ShadowRay(p, w, is_dir, active)
         if visibility:
-            active &= self._unoccluded(it, p, w, is_dir, active)
-        return dr.select(active, value, 0.0)
+            active &= self.visible(row, ray)
+        return dr.select(active, value, 0.0), ray
+
+    def visible(self, row: Row, ray: ShadowRay) -> mi.Bool:
+        """V(i, j) of a shadow ray of :meth:`element_at` (False where the ray is inactive)."""
+        return ray.active & self._unoccluded(row.it, ray.p, ray.w, ray.is_dir, ray.active)
 
     def _unoccluded(self, it: mi.SurfaceInteraction3f, p: mi.Point3f, w: mi.Vector3f, is_dir: mi.Bool,
                     active: mi.Bool) -> mi.Bool:
@@ -200,17 +247,12 @@ class TransportMatrix:
         visible = mi.Bool(active) & self._unoccluded(it, p, w, is_dir, active)
         return mi.Spectrum(dr.select(visible, 1.0, 0.0))
 
-    def _gather_bsdf(self, i: mi.UInt32, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
-        """f_i(w_o, w) |cos| at gather point i: closed form where Lambertian, else the BSDF call."""
-        gp = self.gp
-        lambert = dr.gather(mi.Bool, gp.lambert, i, active)
-        lam = active & lambert
-        f_lambert = dr.gather(mi.Spectrum, gp.f0, i, lam) * \
-            dr.maximum(dr.dot(dr.gather(mi.Vector3f, self._gp_ns, i, lam), w), 0.0)
-        exact = active & ~lambert
-        si = dr.gather(mi.SurfaceInteraction3f, gp.si, i, exact)
-        gbsdf = dr.gather(mi.BSDFPtr, gp.bsdf, i, exact)
-        return dr.select(lambert, f_lambert, gbsdf.eval(mi.BSDFContext(), si, si.to_local(w), exact))
+    def _gather_bsdf(self, row: Row, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
+        """f_i(w_o, w) |cos| at the row's gather points: closed form where Lambertian, else the BSDF call."""
+        f_lambert = row.f0 * dr.maximum(dr.dot(row.ns, w), 0.0)
+        exact = active & ~row.lambert
+        si = row.si
+        return dr.select(row.lambert, f_lambert, row.bsdf.eval(mi.BSDFContext(), si, si.to_local(w), exact))
 
     def _vpl_bsdf(self, j: mi.UInt32, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
         """f_s(w_i, -w) |cos| of INDIRECT VPLs, in importance mode (the VPL is a light-path vertex)."""
@@ -233,9 +275,10 @@ class TransportMatrix:
         return spec * dr.square(ds.dist)
 
     # ------------------------------------------------------------------------------------------
-    def accumulate(self, cols_per_row: int, pairs: PairFn, rows: int | None = None,
+    def accumulate(self, cols_per_row: int, pairs: PairFn | None, rows: int | None = None,
                    stage: str = "elements", out: mi.Spectrum | None = None,
-                   order: mi.UInt32 | None = None, raw: bool = False, slot_major: bool = True) -> mi.Spectrum:
+                   order: mi.UInt32 | None = None, raw: bool = False, slot_major: bool = True,
+                   evaluate: EvalFn | None = None) -> mi.Spectrum:
         """sum_k w(i, k) A(i, j(i, k)) for every row i < ``rows`` (or every row listed in ``order``),
         k < ``cols_per_row``.
 
@@ -251,7 +294,9 @@ class TransportMatrix:
         row's slots in consecutive lanes instead: better where the rows are scattered (a pixel subset)
         and the slots are columns along the VPLs' Morton curve. Tiles hold at most ``self.chunk``
         elements; offsets are opaque so every tile reuses one compiled kernel. ``raw=True`` traces only
-        the shadow rays of the same pairs (:meth:`shadow_ray_only`).
+        the shadow rays of the same pairs (:meth:`shadow_ray_only`). ``evaluate(i, k) -> (value, mask)``
+        replaces ``pairs`` where a stage computes its slots' weighted values itself (one shadow ray
+        per slot whose mask is set).
         """
         rows = self.m if rows is None else rows
         out = dr.zeros(mi.Spectrum, rows) if out is None else out
@@ -264,8 +309,11 @@ class TransportMatrix:
         t0 = time.perf_counter()
         for tile in self._lane_tiles(count, cols_per_row, order, slot_major):
             i, cur_k = tile.i, tile.cols
-            j, w, act = pairs(i, tile.k)
-            value = self.shadow_ray_only(i, j, act) if raw else self.element(i, j, act) * w
+            if evaluate is not None:
+                value, act = evaluate(i, tile.k)
+            else:
+                j, w, act = pairs(i, tile.k)
+                value = self.shadow_ray_only(i, j, act) if raw else self.element(i, j, act) * w
             hit = dr.select(act, mi.UInt32(1), mi.UInt32(0))
             if tile.src is not None:  # row-major re-read of the slot-major tile: one block per row
                 dr.eval(value, hit)

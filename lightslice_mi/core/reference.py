@@ -221,14 +221,25 @@ class SubsetErrors:
 
 
 def subset_errors(image, ref: SubsetReference, seed: int = 0, resamples: int = BOOTSTRAP,
-                  coverage: float = COVERAGE) -> SubsetErrors:
-    """Average relative error and L2 error of ``image`` (the full frame) estimated on the subset."""
+                  coverage: float = COVERAGE, mask: np.ndarray | None = None) -> SubsetErrors:
+    """Average relative error and L2 error of ``image`` (the full frame) estimated on the subset, or
+    on its pixels where ``mask`` (height x width, bool) is set: e.g. the glossy pixels alone (the
+    L2 error is then scaled to the frame as if every pixel were like those)."""
     img = as_rgb(image, name="image", dtype=np.float64)
     if img.shape != ref.image.shape:
         raise LightsliceError(f"subset errors: image shape {img.shape} does not match the reference's "
                               f"{ref.image.shape}")
     tiles = ref.subset.tile_ids()
     sel = tiles >= 0
+    # the luminance floor of the whole subset, so that a masked part's errors compare with the rest's
+    fixed_mean = float(np.mean(ref.image[sel] @ REC709)) if mask is not None else None
+    if mask is not None:
+        if np.shape(mask) != sel.shape:
+            raise LightsliceError(f"subset errors: mask shape {np.shape(mask)} does not match the film's "
+                                  f"{sel.shape}")
+        sel &= np.asarray(mask, bool)
+        if not sel.any():
+            raise LightsliceError("subset errors: the mask leaves no pixel of the subset")
     a, b, t = img[sel], ref.image[sel], tiles[sel]
     ya, yb = a @ REC709, b @ REC709
     k = len(ref.subset.origins)
@@ -240,8 +251,8 @@ def subset_errors(image, ref: SubsetReference, seed: int = 0, resamples: int = B
 
     def estimate(w: np.ndarray) -> tuple[float, float]:
         """Both metrics for tile multiplicities w (ones: the subset itself)."""
-        pix = float(w @ count)
-        mean_y = float(w @ y_ref) / pix
+        pix = max(float(w @ count), 1.0)
+        mean_y = float(w @ y_ref) / pix if fixed_mean is None else fixed_mean
         floor = FLOOR_FRACTION * mean_y if mean_y > 0 else 1.0
         rel = np.bincount(t, weights=np.abs(ya - yb) / np.maximum(yb, floor), minlength=k)
         return float(w @ rel) / pix, math.sqrt(frame * float(w @ sq) / pix)

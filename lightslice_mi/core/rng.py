@@ -33,6 +33,7 @@ class Stream(IntEnum):
     LIGHT_TREE = 0x11C7  # lightcuts' tree build (random split candidates)
     REFERENCE_PIXELS = 0x7E5F  # tiles of the exact reference on a pixel subset
     REFERENCE_BOOTSTRAP = 0xB007  # its bootstrap resamples
+    GLOSSY_RESAMPLING = 0x6105  # glossy gather points' choice among their candidates in a cluster
 
 
 #: Particle batches per render (the streams PARTICLES .. PARTICLES + PARTICLE_BATCHES - 1).

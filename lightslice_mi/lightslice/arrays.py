@@ -70,12 +70,22 @@ def splitmix64(x: mi.UInt64) -> mi.UInt64:
     return x ^ (x >> 31)
 
 
-def uniform64(key: mi.UInt64, seed: int) -> mi.Float64:
+def stream_key(seed: int, stream: Stream) -> int:
+    """The 64-bit salt of a (seed, stream) pair for the keyed generators below."""
+    seq = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(stream)])
+    return int(seq.generate_state(1, np.uint64)[0])
+
+
+def uniform64(key: mi.UInt64, seed: int, stream: Stream = Stream.COUNT_SKETCH) -> mi.Float64:
     """Uniform [0, 1) double from a 64-bit key and a seed."""
-    seq = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, Stream.COUNT_SKETCH])
-    s = int(seq.generate_state(1, np.uint64)[0])
-    h = splitmix64(mi.UInt64(key) ^ mi.UInt64(s))
+    h = splitmix64(mi.UInt64(key) ^ mi.UInt64(stream_key(seed, stream)))
     return mi.Float64(h >> 11) * (1.0 / 9007199254740992.0)
+
+
+def uniform32(key: mi.UInt64, salt: int) -> mi.Float:
+    """Uniform [0, 1) float from a 64-bit key and a :func:`stream_key` salt."""
+    h = splitmix64(mi.UInt64(key) ^ dr.opaque(mi.UInt64, salt))  # opaque: one kernel for every seed
+    return mi.Float(mi.UInt32(h >> 40)) * (1.0 / 16777216.0)
 
 
 def for_rows(nr: int, state: tuple, body):

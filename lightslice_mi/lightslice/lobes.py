@@ -34,8 +34,8 @@ norms), and a representative inside K_i contributes nothing. Both parts are unbi
    :func:`vpl_cone_candidates` keeps per slice the VPLs whose cone can reach the slice's bounding
    sphere, and the pairs (i, j) with i in VPL j's cone are summed exactly and masked like K_i (a pair
    in both cones is counted once, with the gather point's cone).
-5. :func:`extra_representatives`: glossy gather points without a cone average K representatives per
-   cluster (the integrator's ``glossy_samples``).
+5. :func:`glossy_without_cone`: the glossy gather points left without a cone, which choose their
+   representatives by their own lobe (:mod:`lightslice_mi.lightslice.resampling`).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ import numpy as np
 
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
-from lightslice_mi.core.kernel import TransportMatrix, coherent_order
+from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.vpl import VPLKind
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
@@ -435,41 +435,3 @@ def glossy_without_cone(gp: GatherPoints, cones: LobeCones | None) -> np.ndarray
     if cones is not None:
         glossy &= np.asarray(cones.cos) >= 1.5
     return np.nonzero(glossy)[0]
-
-
-def extra_representatives(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col: mi.UInt32,
-                          rep_w: mi.Float, c_max: int, s: int, K: int, out: mi.Spectrum,
-                          invalid_slice: int, stage: str = "glossy_samples", exclude=None) -> int:
-    """Add representatives 1..K-1 of every cluster to the gather points ``gids``, each weighted 1/K.
-
-    Sample t of a gather point uses representatives t + s q, q = 0..K-1, of the K s drawn per cluster
-    (the reconstruction adds q = 0 with weight 1/K): K independent draws, K times fewer variance, for
-    the glossy gather points whose rows a slice-wide representative follows worst. Returns the number
-    of (gather point, representative) pairs evaluated.
-    """
-    per = c_max * (K - 1)
-    if len(gids) == 0 or per == 0:
-        return 0
-    S = s * K
-    sl_np = np.asarray(slice_id)
-    order = coherent_order(s, sl_np[gids], None)
-    order = dr.gather(mi.UInt32, mi.UInt32(gids.astype(np.uint32)), order)
-
-    def pairs(i: mi.UInt32, lane: mi.UInt32):
-        kk = lane // dr.opaque(mi.UInt32, K - 1)
-        q = lane - kk * dr.opaque(mi.UInt32, K - 1) + 1
-        sl = dr.gather(mi.UInt32, slice_id, i)
-        ok = sl != invalid_slice
-        t = i % dr.opaque(mi.UInt32, s)
-        slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) \
-            + t + dr.opaque(mi.UInt32, s) * q
-        w = dr.gather(mi.Float, rep_w, slot, ok) * (1.0 / K)
-        j = dr.gather(mi.UInt32, rep_col, slot, ok)
-        ok &= w > 0
-        if exclude is not None:
-            ok &= ~exclude(i, j, ok)
-        return j, w, ok
-
-    before = A.stats.by_stage.get(stage, (0, 0.0))[0]
-    A.accumulate(per, pairs, stage=stage, out=out, order=order)
-    return A.stats.by_stage[stage][0] - before

@@ -6,6 +6,7 @@
     initial  = cluster_columns(reduced.R, n_initial, seed)     # 3. initial clustering: C_k^R
     clusters = refine_slices(reduced.R, slices, initial, ...)  # 4. per-slice refinement: C_k^{L_i}
     estimate = reconstruct(A, slices, clusters, lobes, ...)    # 5. per-slice reconstruction
+                                                               #    (+ glossy rows resampled: 5b)
 
 Each step takes and returns small records; :class:`LightSliceResult` keeps what pictures and benchmarks
 need from a render (slices, R, the clusters).
@@ -27,7 +28,6 @@ from lightslice_mi.lightslice.lobes import (
     cone_candidates,
     cone_groups,
     cone_sums,
-    extra_representatives,
     grouped_cone_sums,
     in_cone,
     in_vpl_cone,
@@ -38,6 +38,7 @@ from lightslice_mi.lightslice.lobes import (
 )
 from lightslice_mi.lightslice.planning import use_luminance
 from lightslice_mi.lightslice.refinement import PerSliceClusters, refine_clusters
+from lightslice_mi.lightslice.resampling import Resampling, resample
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
     Slices,
@@ -101,8 +102,8 @@ class LightSliceResult:
     initial: GlobalClusters
     clusters: PerSliceClusters
     lobes: LobeSplit | None
-    glossy: np.ndarray  # gather points that average K representatives per cluster
-    K: int
+    glossy: np.ndarray  # gather points that resample (stage 5b) when ``resampling.active``
+    resampling: Resampling
 
 
 def slice_size(m: int, max_slice_size: int = 0) -> int:
@@ -183,31 +184,31 @@ def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, colum
 
 
 def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
-                         K: int, lobes: LobeSplit | None) -> tuple[PairFn, mi.UInt32]:
+                         res: Resampling, lobes: LobeSplit | None) -> tuple[PairFn, mi.UInt32]:
     """Step 5's (gather point, slot) -> (representative, weight, mask) map and its row order
     (:func:`~lightslice_mi.core.kernel.coherent_order` by slice and sample).
 
     Gather point i (sample t = i mod s) of slice S uses the t-th representative of each of S's
-    clusters (glossy gather points ``glossy`` weigh it 1 / K: they average K of them)."""
+    clusters; the glossy gather points ``glossy`` are left to step 5b where ``res`` is active."""
     gp = A.gp
     c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
     slice_id = slices.slice_id
     rep_col, rep_w = clusters.rep_col, clusters.rep_weight
     cones = lobes.cones if lobes is not None else None
     in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
-    extra = mi.Bool(False)
-    if K > 1:
-        extra = dr.zeros(mi.Bool, gp.m)
-        dr.scatter(extra, True, mi.UInt32(glossy.astype(np.uint32)))
+    own = res.active and len(glossy) > 0
+    if own:
+        resampled = dr.zeros(mi.Bool, gp.m)
+        dr.scatter(resampled, True, mi.UInt32(glossy.astype(np.uint32)))
 
     def pairs(i: mi.UInt32, kk: mi.UInt32):
         sl = dr.gather(mi.UInt32, slice_id, i)
         ok = sl != INVALID_SLICE
+        if own:
+            ok &= ~dr.gather(mi.Bool, resampled, i, ok)
         t = i % dr.opaque(mi.UInt32, s)
         slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
         w = dr.gather(mi.Float, rep_w, slot, ok)
-        if K > 1:
-            w = dr.select(dr.gather(mi.Bool, extra, i), w * (1.0 / K), w)
         j = dr.gather(mi.UInt32, rep_col, slot, ok)
         if cones is not None:
             # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
@@ -217,22 +218,27 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
         return j, w, ok & (w > 0)
 
     sl_np = np.asarray(slice_id)
-    return pairs, coherent_order(s, sl_np, sl_np != INVALID_SLICE)
+    keep = sl_np != INVALID_SLICE
+    if own:
+        keep[glossy] = False
+    return pairs, coherent_order(s, sl_np, keep)
 
 
 def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
-                K: int, lobes: LobeSplit | None, times: dict[str, float]) -> tuple[mi.Spectrum, int]:
+                res: Resampling, lobes: LobeSplit | None, seed: int,
+                times: dict[str, float]) -> tuple[mi.Spectrum, int]:
     """Step 5: every gather point's sum over its slice's cluster representatives
     (:func:`reconstruction_pairs`); only S's rows of those columns are traced. Then the lobe cones'
-    exact sums and the glossy gather points' extra representatives. Returns the estimate and the
-    number of lobe pairs."""
+    exact sums, and step 5b: the glossy gather points resample each cluster's candidates by their
+    own lobe (:mod:`~lightslice_mi.lightslice.resampling`). Returns the estimate and the number of
+    lobe pairs."""
     gp = A.gp
     c_max, s = clusters.c_max, gp.spp
     slice_id = slices.slice_id
     rep_col, rep_w = clusters.rep_col, clusters.rep_weight
     cones = lobes.cones if lobes is not None else None
     in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
-    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, K, lobes)
+    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes)
     with timed(times, "reconstruction"):
         estimate = A.accumulate(c_max, pairs, stage="reconstruction", order=order) if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
@@ -250,8 +256,8 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
         with timed(times, "vpl_lobes"):
             lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand,
                                     estimate, stage="vpl_lobes", pred=only_vc, gids=all_g)
-    if K > 1 and c_max > 0:
-        with timed(times, "glossy_samples"):
-            extra_representatives(A, glossy, slice_id, rep_col, rep_w, c_max, s, K, estimate, INVALID_SLICE,
-                                  exclude=in_vc)
+    if res.active and c_max > 0:
+        with timed(times, "glossy_resampling"):
+            resample(A, glossy, slice_id, rep_col, rep_w, c_max, s, res, seed, estimate, INVALID_SLICE,
+                     exclude=in_vc)
     return estimate, lobe_pairs

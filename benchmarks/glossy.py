@@ -1,0 +1,182 @@
+"""Glossy rows at HD: LightSlice's glossy gather points resampling inside clusters, against averaging
+K shared representatives and the paper's single shared one, split into glossy and diffuse pixels.
+
+    python -m benchmarks.glossy [--scenes veach-ajar/scene.xml staircase2/scene.xml]
+                                [--resolution 1280x720] [--spp 4] [--vpls 300000] [--pixels 2048]
+
+Per scene and setting: time per stage, the glossy stages' share, shadow rays and seconds per glossy
+gather point, the error against the exact sums on a pixel subset (all its pixels, the glossy ones and
+the diffuse ones), and on 16x16 crops of the most glossy regions the ratio of the crop's mean to a
+``vpl`` render of the same crop at ``--crop-spp``. Results: ``benchmarks/results/glossy.md`` / ``.json``.
+Each (scene, setting) record is kept in ``benchmarks/results/.glossy_cache.json`` while the run lasts,
+so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+import lightslice_mi  # noqa: F401  (libLLVM and variant)
+from benchmarks.common import RESULTS, md_table, shared_scenes, write_results
+from lightslice_mi.backend.jit import release_memory
+from lightslice_mi.core.gather import splat
+from lightslice_mi.core.reference import choose_pixels, subset_errors, subset_reference, tile_size
+from lightslice_mi.io import crops
+from lightslice_mi.progress import set_quiet
+
+#: Settings compared: name -> LightSlice properties.
+SETTINGS = {
+    "resample (default)": {},
+    "average K=4": {"glossy_samples": 4, "glossy_candidates": 1},
+    "shared (paper)": {"glossy_samples": 1, "glossy_candidates": 1},
+}
+#: The stages that exist for glossy gather points only.
+GLOSSY_STAGES = ("lobe_setup", "lobes", "vpl_lobes", "glossy_resampling")
+CROP = 16
+
+
+def glossy_pixels(film: mi.Film, gp) -> np.ndarray:
+    """Pixels whose filter weight comes mostly from non-Lambertian gather points."""
+    film.prepare([])
+    g = np.array(splat(film, gp, mi.Spectrum(dr.select(gp.valid & ~gp.lambert, 1.0, 0.0))))[..., 0]
+    film.prepare([])
+    d = np.array(splat(film, gp, mi.Spectrum(dr.select(gp.valid, 1.0, 0.0))))[..., 0]
+    return g > 0.5 * np.maximum(d, 1e-9)
+
+
+def glossy_crops(mask: np.ndarray, count: int) -> list[crops.Crop]:
+    """The ``count`` 16x16 windows (on a grid) with the largest glossy share, not adjacent."""
+    h, w = mask.shape
+    cells = [(mask[y:y + CROP, x:x + CROP].mean(), x, y)
+             for y in range(0, h - CROP + 1, CROP) for x in range(0, w - CROP + 1, CROP)]
+    cells.sort(reverse=True)
+    out: list[crops.Crop] = []
+    for _, x, y in cells:
+        if all(abs(x - c.x) > 4 * CROP or abs(y - c.y) > 4 * CROP for c in out):
+            out.append(crops.Crop(x, y, CROP, CROP))
+        if len(out) == count:
+            break
+    return out
+
+
+def run_scene(rel: str, args, cache: dict) -> list[dict]:
+    w, h = args.resolution
+    scene = mi.load_file(str(shared_scenes() / rel), resx=w, resy=h, spp=args.spp, max_depth=8)
+    film = scene.sensors()[0].film()
+    ref = mask = None
+    rows = []
+    settings = {k: v for k, v in SETTINGS.items() if k in args.settings}
+    for name, props in settings.items():
+        key = f"{rel}|{w}x{h}|{args.spp}|{args.vpls}|{name}"
+        if key in cache:
+            rows.append(cache[key])
+            print(f"{rel} {name}: cached", flush=True)
+            continue
+        integ = mi.load_dict({"type": "lightslice", "num_vpls": args.vpls, **props})
+        t0 = time.perf_counter()
+        img = np.array(integ.render(scene, seed=0))[..., :3]
+        total = time.perf_counter() - t0
+        st, gp = integ.last_stats, integ.last_gather
+        tm = st["times"]
+        if ref is None:
+            subset = choose_pixels(w, h, args.pixels, 0, tile_size(film.rfilter()))
+            ref = subset_reference(integ, scene, subset)
+            mask = glossy_pixels(film, gp)
+        e_all = subset_errors(img, ref)
+        e_g, e_d = subset_errors(img, ref, mask=mask), subset_errors(img, ref, mask=~mask)
+        n_gl = int(np.sum(np.asarray(gp.valid & ~gp.lambert)))
+        glossy_s = sum(tm.get(k, 0.0) for k in GLOSSY_STAGES)
+        res_gps = st.get("glossy_gather_points", 0)
+        row = {
+            "scene": rel, "setting": name, "props": props, "seconds": total,
+            "times": {k: v for k, v in tm.items()}, "glossy_seconds": glossy_s,
+            "glossy_share": glossy_s / total, "glossy_gather_points": n_gl,
+            "resampled_gather_points": res_gps, "cone_gather_points": st.get("lobe_gather_points", 0),
+            "lobe_pairs": st.get("lobe_elements", 0),
+            "resampling_rays": st.get("glossy_resampling_rays", 0),
+            "rays_per_resampled_gp": st.get("glossy_resampling_rays", 0) / max(res_gps, 1),
+            "us_per_resampled_gp": 1e6 * tm.get("glossy_resampling", 0.0) / max(res_gps, 1),
+            "shadow_rays": st["shadow_rays"], "glossy_pixel_share": float(mask.mean()),
+            "error": e_all.avg_rel_error, "error_ci": list(e_all.avg_rel_error_ci),
+            "error_glossy": e_g.avg_rel_error, "error_glossy_ci": list(e_g.avg_rel_error_ci),
+            "error_diffuse": e_d.avg_rel_error, "error_diffuse_ci": list(e_d.avg_rel_error_ci),
+            "image_crops": {f"{c.x},{c.y}": float(c.of(img).mean()) for c in glossy_crops(mask, args.crops)},
+        }
+        row["glossy_over_diffuse"] = row["error_glossy"] / max(row["error_diffuse"], 1e-12)
+        print(f"{rel} {name}: {total:.0f} s, error {100 * row['error']:.2f} % (glossy "
+              f"{100 * row['error_glossy']:.2f}, diffuse {100 * row['error_diffuse']:.2f}), glossy stages "
+              f"{100 * row['glossy_share']:.0f} %", flush=True)
+        cache[key] = row
+        (RESULTS / ".glossy_cache.json").write_text(json.dumps(cache, default=str))
+        rows.append(row)
+        del integ, img
+        release_memory()
+    # crops: vpl at crop_spp on the glossy windows, against each setting's full-frame crop means
+    ckey = f"{rel}|{w}x{h}|{args.vpls}|crops|{args.crop_spp}"
+    if args.crop_spp > 0 and rows:
+        if ckey not in cache:
+            out = {}
+            vpl = mi.load_dict({"type": "vpl", "num_vpls": args.vpls})
+            for spec in rows[0]["image_crops"]:
+                x, y = map(int, spec.split(","))
+                t0 = time.perf_counter()
+                img = crops.render_crop(scene, crops.Crop(x, y, CROP, CROP), vpl, args.crop_spp)
+                out[spec] = {"mean": float(img.mean()), "seconds": time.perf_counter() - t0}
+                print(f"{rel} vpl crop {spec}: {out[spec]['seconds']:.0f} s", flush=True)
+            cache[ckey] = out
+            (RESULTS / ".glossy_cache.json").write_text(json.dumps(cache, default=str))
+        ref_crops = cache[ckey]
+        for row in rows:
+            row["crop_ratios"] = {k: v / max(ref_crops[k]["mean"], 1e-30)
+                                  for k, v in row["image_crops"].items()}
+            row["worst_crop_off"] = max(abs(r - 1) for r in row["crop_ratios"].values())
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", nargs="+", default=["veach-ajar/scene.xml", "staircase2/scene.xml"])
+    ap.add_argument("--resolution", type=lambda s: tuple(int(v) for v in s.split("x")), default=(1280, 720))
+    ap.add_argument("--spp", type=int, default=4)
+    ap.add_argument("--vpls", type=int, default=300_000)
+    ap.add_argument("--pixels", type=int, default=2048)
+    ap.add_argument("--crops", type=int, default=2)
+    ap.add_argument("--crop-spp", type=int, default=32)
+    ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    args = ap.parse_args(argv)
+    set_quiet(True)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    cache_path = RESULTS / ".glossy_cache.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    t0 = time.perf_counter()
+    rows = [r for rel in args.scenes for r in run_scene(rel, args, cache)]
+    for r in rows:
+        r["error %"] = 100 * r["error"]
+        r["glossy %"] = 100 * r["error_glossy"]
+        r["diffuse %"] = 100 * r["error_diffuse"]
+        r["glossy share %"] = 100 * r["glossy_share"]
+        r["worst crop %"] = 100 * r.get("worst_crop_off", float("nan"))
+    w, h = args.resolution
+    md = (f"{w}x{h}, {args.spp} spp, {args.vpls} VPLs, seed 0; errors against the exact sums on "
+          f"{args.pixels} pixels (95 % bootstrap intervals in the JSON); glossy pixels: most of their "
+          f"filter weight from non-Lambertian gather points; crops: {args.crops} 16x16 windows with the "
+          f"largest glossy share, each crop's mean against `vpl` on the same window at {args.crop_spp} spp. "
+          f"Total {(time.perf_counter() - t0) / 60:.1f} min (cached records not re-run).\n\n")
+    md += md_table(rows, [("scene", "scene"), ("setting", "setting"), ("seconds", "time (s)"),
+                          ("glossy_seconds", "glossy stages (s)"), ("glossy share %", "glossy share %"),
+                          ("error %", "error %"), ("glossy %", "glossy px %"), ("diffuse %", "diffuse px %"),
+                          ("glossy_over_diffuse", "glossy / diffuse"),
+                          ("rays_per_resampled_gp", "rays / resampled gp"),
+                          ("us_per_resampled_gp", "us / resampled gp"), ("worst crop %", "worst crop off %")])
+    write_results("glossy", {"rows": rows, "args": vars(args)}, md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
