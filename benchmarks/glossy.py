@@ -35,7 +35,15 @@ SETTINGS = {
     "resample (default)": {},
     "average K=4": {"glossy_samples": 4, "glossy_candidates": 1},
     "shared (paper)": {"glossy_samples": 1, "glossy_candidates": 1},
+    "resample M=4": {"glossy_candidates": 4},
+    "resample M=16": {"glossy_candidates": 16},
+    "resample K=2 M=8": {"glossy_samples": 2},
+    "no cones, resample": {"lobes": False},
+    "no cones, resample M=32": {"lobes": False, "glossy_candidates": 32},
+    "no cones, shared": {"lobes": False, "glossy_samples": 1, "glossy_candidates": 1},
 }
+#: Settings run when --settings is not given.
+DEFAULT_SETTINGS = ("resample (default)", "average K=4", "shared (paper)")
 #: The stages that exist for glossy gather points only.
 GLOSSY_STAGES = ("lobe_setup", "lobes", "vpl_lobes", "glossy_resampling")
 CROP = 16
@@ -71,14 +79,17 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
     film = scene.sensors()[0].film()
     ref = mask = None
     rows = []
-    settings = {k: v for k, v in SETTINGS.items() if k in args.settings}
+    settings = {k: SETTINGS[k] for k in args.settings}
+    small = mi.load_file(str(shared_scenes() / rel), resx=max(w // 8, 16), resy=max(h // 8, 9),
+                         spp=args.spp, max_depth=8)
     for name, props in settings.items():
-        key = f"{rel}|{w}x{h}|{args.spp}|{args.vpls}|{name}"
+        key = f"{rel}|{w}x{h}|{args.spp}|{args.vpls}|{args.pixels}|{name}"
         if key in cache:
             rows.append(cache[key])
             print(f"{rel} {name}: cached", flush=True)
             continue
         integ = mi.load_dict({"type": "lightslice", "num_vpls": args.vpls, **props})
+        integ.render(small, seed=0)  # untimed, at 1/8 of the size: compiles the setting's kernels
         t0 = time.perf_counter()
         img = np.array(integ.render(scene, seed=0))[..., :3]
         total = time.perf_counter() - t0
@@ -95,7 +106,7 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
         res_gps = st.get("glossy_gather_points", 0)
         row = {
             "scene": rel, "setting": name, "props": props, "seconds": total,
-            "times": {k: v for k, v in tm.items()}, "glossy_seconds": glossy_s,
+            "times": dict(tm), "glossy_seconds": glossy_s,
             "glossy_share": glossy_s / total, "glossy_gather_points": n_gl,
             "resampled_gather_points": res_gps, "cone_gather_points": st.get("lobe_gather_points", 0),
             "lobe_pairs": st.get("lobe_elements", 0),
@@ -103,6 +114,8 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
             "rays_per_resampled_gp": st.get("glossy_resampling_rays", 0) / max(res_gps, 1),
             "us_per_resampled_gp": 1e6 * tm.get("glossy_resampling", 0.0) / max(res_gps, 1),
             "shadow_rays": st["shadow_rays"], "glossy_pixel_share": float(mask.mean()),
+            "stage_rays": {k[:-5]: v for k, v in dict(st).items()
+                           if k.endswith("_rays") and k != "shadow_rays"},
             "error": e_all.avg_rel_error, "error_ci": list(e_all.avg_rel_error_ci),
             "error_glossy": e_g.avg_rel_error, "error_glossy_ci": list(e_g.avg_rel_error_ci),
             "error_diffuse": e_d.avg_rel_error, "error_diffuse_ci": list(e_d.avg_rel_error_ci),
@@ -147,8 +160,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--vpls", type=int, default=300_000)
     ap.add_argument("--pixels", type=int, default=2048)
     ap.add_argument("--crops", type=int, default=2)
-    ap.add_argument("--crop-spp", type=int, default=32)
-    ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--crop-spp", type=int, default=32, help="0: no crops")
+    ap.add_argument("--name", default="glossy", help="result files benchmarks/results/<name>.md / .json")
+    ap.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), choices=list(SETTINGS))
     args = ap.parse_args(argv)
     set_quiet(True)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -174,7 +188,7 @@ def main(argv: list[str] | None = None) -> None:
                           ("glossy_over_diffuse", "glossy / diffuse"),
                           ("rays_per_resampled_gp", "rays / resampled gp"),
                           ("us_per_resampled_gp", "us / resampled gp"), ("worst crop %", "worst crop off %")])
-    write_results("glossy", {"rows": rows, "args": vars(args)}, md)
+    write_results(args.name, {"rows": rows, "args": vars(args)}, md)
     print(md)
 
 

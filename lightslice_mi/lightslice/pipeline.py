@@ -257,7 +257,15 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
             lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand,
                                     estimate, stage="vpl_lobes", pred=only_vc, gids=all_g)
     if res.active and c_max > 0:
+        def summed_exactly(i, j, active):
+            hit = mi.Bool(False)
+            if cones is not None:
+                hit |= in_cone(A, cones, i, j, active)
+            if in_vc is not None:
+                hit |= in_vc(i, j, active)
+            return hit
+
         with timed(times, "glossy_resampling"):
             resample(A, glossy, slice_id, rep_col, rep_w, c_max, s, res, seed, estimate, INVALID_SLICE,
-                     exclude=in_vc)
+                     exclude=summed_exactly if lobes is not None else None)
     return estimate, lobe_pairs
