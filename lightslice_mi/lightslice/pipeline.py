@@ -257,15 +257,9 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
             lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand,
                                     estimate, stage="vpl_lobes", pred=only_vc, gids=all_g)
     if res.active and c_max > 0:
-        def summed_exactly(i, j, active):
-            hit = mi.Bool(False)
-            if cones is not None:
-                hit |= in_cone(A, cones, i, j, active)
-            if in_vc is not None:
-                hit |= in_vc(i, j, active)
-            return hit
-
+        # the resampled gather points have no cone of their own (glossy_without_cone); a chosen VPL
+        # whose cone holds the gather point is dropped after the choice, the pair being summed above
         with timed(times, "glossy_resampling"):
             resample(A, glossy, slice_id, rep_col, rep_w, c_max, s, res, seed, estimate, INVALID_SLICE,
-                     exclude=summed_exactly if lobes is not None else None)
+                     exclude=in_vc)
     return estimate, lobe_pairs

@@ -69,13 +69,11 @@ def candidate_slot(base: mi.UInt32, spp: int, M: int, q: mi.UInt32, c) -> mi.UIn
 
 def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: mi.UInt32,
            rep_col: mi.UInt32, rep_w: mi.Float, key: mi.UInt64, salt: int,
-           active: mi.Bool, exclude=None) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
+           active: mi.Bool) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
     """One resampled choice of the gather points of ``row`` among M candidates (module docstring).
 
     Returns (y, value, ray): the cluster's estimate is ``value`` where ``ray`` is unoccluded; the
     gather point's side of A is gathered once, and the chosen element is not evaluated again.
-    Candidates where ``exclude(i, j)`` holds (pairs summed elsewhere, e.g. inside a lobe cone) count
-    as zero: the estimate is then of the cluster's sum without them.
     """
     width = dr.width(slot0)
 
@@ -83,10 +81,7 @@ def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: 
         slot = candidate_slot(slot0, spp, M, q, c)
         j = dr.gather(mi.UInt32, rep_col, slot, active)
         inv_p = dr.gather(mi.Float, rep_w, slot, active)
-        use = active & (inv_p > 0)
-        if exclude is not None:
-            use &= ~exclude(row.i, j, use)
-        value, ray = A.element_at(row, j, use, visibility=False)
+        value, ray = A.element_at(row, j, active & (inv_p > 0), visibility=False)
         f = luminance(value)
         w = f * inv_p
         wsum = wsum + w
@@ -127,7 +122,11 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
         # key: gather point (< 2^32) | cluster lane (< 2^24) | candidate (< 2^8)
         key = (mi.UInt64(i) << 32) | (mi.UInt64(lane) << 8)
         row = A.row(i, ok)
-        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, exclude)
+        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active)
+        if exclude is not None:
+            # a pair summed elsewhere (a VPL's lobe cone): the estimate is of A without it, still
+            # unbiased (the candidates' weights only need to cover it)
+            ray = ray._replace(active=ray.active & ~exclude(i, y, ray.active))
         visible = A.visible(row, ray)
         return dr.select(visible, value * (1.0 / K), 0.0), ray.active
 
