@@ -169,14 +169,19 @@ def main(argv: list[str] | None = None) -> None:
     cache_path = RESULTS / ".glossy_cache.json"
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     t0 = time.perf_counter()
-    rows = [r for rel in args.scenes for r in run_scene(rel, args, cache)]
+    for rel in args.scenes:
+        run_scene(rel, args, cache)
+    cache_path.write_text(json.dumps(cache, default=str))
+    # every record of these scenes at this size, also those of settings an earlier run measured
+    w, h = args.resolution
+    tag = f"|{w}x{h}|{args.spp}|{args.vpls}|{args.pixels}|"
+    rows = [v for k, v in cache.items() if tag in k and k.split("|")[0] in args.scenes]
     for r in rows:
         r["error %"] = 100 * r["error"]
         r["glossy %"] = 100 * r["error_glossy"]
         r["diffuse %"] = 100 * r["error_diffuse"]
         r["glossy share %"] = 100 * r["glossy_share"]
         r["worst crop %"] = 100 * r.get("worst_crop_off", float("nan"))
-    w, h = args.resolution
     md = (f"{w}x{h}, {args.spp} spp, {args.vpls} VPLs, seed 0; errors against the exact sums on "
           f"{args.pixels} pixels (95 % bootstrap intervals in the JSON); glossy pixels: most of their "
           f"filter weight from non-Lambertian gather points; crops: {args.crops} 16x16 windows with the "
