@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 import time
@@ -91,7 +92,7 @@ def write_results(name: str, data: dict[str, Any], markdown: str) -> tuple[Path,
     """Write ``results/<name>.json`` and ``results/<name>.md`` (the markdown gets command + machine)."""
     RESULTS.mkdir(parents=True, exist_ok=True)
     info = machine()
-    command = "python -m " + " ".join([f"benchmarks.{name.split('_')[0]}"] + sys.argv[1:])
+    command = "python -m " + shlex.join([f"benchmarks.{name.split('_')[0]}"] + sys.argv[1:])
     data = {"command": command, "machine": info, **data}
     js = RESULTS / f"{name}.json"
     js.write_text(json.dumps(data, indent=2, default=str))
