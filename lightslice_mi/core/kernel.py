@@ -218,8 +218,8 @@ class TransportMatrix:
             emit = dr.select(is_point, emit * self._point_emission(it, j, is_point), emit)
         active &= dr.any(emit > 0.0)
         f = self._gather_bsdf(row, w, active)
-        value = beta_f = row.beta * f * emit * geom
-        active &= dr.any(beta_f > 0.0)
+        value = row.beta * f * emit * geom
+        active &= dr.any(value > 0.0)
         ray = ShadowRay(p, w, is_dir, active)
         if visibility:
             active &= self.visible(row, ray)

@@ -76,9 +76,9 @@ def stream_key(seed: int, stream: Stream) -> int:
     return int(seq.generate_state(1, np.uint64)[0])
 
 
-def uniform64(key: mi.UInt64, seed: int, stream: Stream = Stream.COUNT_SKETCH) -> mi.Float64:
-    """Uniform [0, 1) double from a 64-bit key and a seed."""
-    h = splitmix64(mi.UInt64(key) ^ mi.UInt64(stream_key(seed, stream)))
+def uniform64(key: mi.UInt64, seed: int) -> mi.Float64:
+    """Uniform [0, 1) double from a 64-bit key and a seed (the representatives' stream)."""
+    h = splitmix64(mi.UInt64(key) ^ mi.UInt64(stream_key(seed, Stream.COUNT_SKETCH)))
     return mi.Float64(h >> 11) * (1.0 / 9007199254740992.0)
 
 
