@@ -107,7 +107,8 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int) -> list
     integ.render(scene, seed=0, spp=spp)
     last, gp = integ.last_result, integ.last_gather
     A = TransportMatrix(scene, gp, integ.last_vpls, integ.clamp, integ.max_depth)
-    pairs, order = reconstruction_pairs(A, last.slices, last.clusters, last.glossy, last.K, last.lobes)
+    pairs, order = reconstruction_pairs(A, last.slices, last.clusters, last.glossy, last.resampling,
+                                        last.lobes)
     c_max = last.clusters.c_max
     base = {"scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": A.n}
     out = []

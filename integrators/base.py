@@ -8,6 +8,7 @@ to the film with its reconstruction filter. Subclasses implement only :meth:`Man
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import drjit as dr
@@ -22,13 +23,13 @@ from lightslice_mi.core.budget import check as check_budget
 from lightslice_mi.core.budget import common_parts
 from lightslice_mi.core.budget import peak as peak_parts
 from lightslice_mi.core.color import channel_luminance
-from lightslice_mi.core.gather import sample_gather_points, splat
+from lightslice_mi.core.gather import GatherPoints, sample_gather_points, splat
 from lightslice_mi.core.importance import PILOT_ROWS, select_vpls
 from lightslice_mi.core.kernel import TransportMatrix
-from lightslice_mi.core.region import camera_region
+from lightslice_mi.core.region import CameraRegion, camera_region
 from lightslice_mi.core.stats import RenderStats
-from lightslice_mi.core.usefulness import LOW_USEFULNESS, vpl_usefulness
-from lightslice_mi.core.vpl import generate_vpls
+from lightslice_mi.core.usefulness import LOW_USEFULNESS, Usefulness, vpl_usefulness
+from lightslice_mi.core.vpl import VPLs, generate_vpls
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.progress import Progress, warn
 
@@ -60,6 +61,20 @@ BASE_PROPERTIES = (
 )
 #: Names of the base properties, for the subclasses' parameter tables.
 BASE_NAMES = ", ".join(p.name for p in BASE_PROPERTIES)
+
+
+@dataclass
+class FrameMatrix:
+    """One frame's transport matrix A (None when the scene has no emitters) with its gather points and
+    VPLs, the region the camera sees, the VPLs' usefulness where the selection measured it, and the
+    samples per pixel."""
+
+    gp: GatherPoints
+    vpls: VPLs | None
+    A: TransportMatrix | None
+    region: CameraRegion | None
+    usefulness: Usefulness | None
+    spp: int
 
 
 class ManyLightsIntegrator(ADIntegrator):
@@ -134,6 +149,50 @@ class ManyLightsIntegrator(ADIntegrator):
         raise LightsliceError(f"{self.plugin_name}: the many-lights integrators are not differentiable "
                               "(render_backward is not supported); use Mitsuba's prb for derivatives")
 
+    def build_matrix(self, scene: mi.Scene, sensor: mi.Sensor, seed: int, spp: int,
+                     progress: Progress | None = None, record: RenderStats | None = None,
+                     stats: dict[str, Any] | None = None) -> FrameMatrix:
+        """Gather points (rows of A) and VPLs (columns of A) of one frame: every step of :meth:`render`
+        before :meth:`solve`, a function of the scene, the sensor, ``seed`` and ``spp`` only (a
+        distributed worker rebuilds the same A from them)."""
+        progress = progress or Progress(self.plugin_name, self.progress_stages())
+        record = record or RenderStats(self.plugin_name)
+        stats = {} if stats is None else stats
+        times = record.times
+        film = sensor.film()
+        sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
+        record.memory_estimate = self.check_memory(film, spp)
+        progress.update("gather points", 0.0)
+        t0 = time.perf_counter()
+        gp = sample_gather_points(self, scene, sensor, sampler, self.max_depth)
+        dr.sync_thread()
+        times["gather"] = time.perf_counter() - t0
+        if len(scene.emitters()) == 0:
+            warn(f"{self.plugin_name}: the scene has no emitters: the image is black")
+            return FrameMatrix(gp, None, None, None, None, spp)
+        progress.update("VPLs", 0.0)
+        t0 = time.perf_counter()
+        region = camera_region(scene, gp)
+        vpl_seed = seed if self.vpl_seed < 0 else self.vpl_seed
+        vpls = generate_vpls(scene, self.num_vpls * self.vpl_candidates, self.max_depth,
+                             vpl_seed, region, self.aim_share)
+        dr.sync_thread()
+        times["vpls"] = time.perf_counter() - t0
+        useful = None
+        if self.vpl_candidates > 1:
+            progress.update("VPL importance", 0.0)
+            pool = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
+            vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed, self.vpl_pilot_rows)
+            useful = selection.usefulness
+            stats.update(selection.summary())
+            record.add_kernel(pool.stats.by_stage)
+            del pool  # the candidates: num_vpls x vpl_candidates VPLs
+            release_memory()
+            times["vpl_importance"] = selection.seconds
+        A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
+        A.progress = progress.update
+        return FrameMatrix(gp, vpls, A, region, useful, spp)
+
     def render(self, scene: mi.Scene, sensor: int | mi.Sensor = 0, seed: int = 0, spp: int = 0,
                develop: bool = True, evaluate: bool = True) -> mi.TensorXf:
         check_variant()
@@ -150,40 +209,12 @@ class ManyLightsIntegrator(ADIntegrator):
         t_start = time.perf_counter()
 
         with dr.suspend_grad():
-            sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
-            record.memory_estimate = self.check_memory(film, spp)
-            progress.update("gather points", 0.0)
-            t0 = time.perf_counter()
-            gp = sample_gather_points(self, scene, sensor, sampler, self.max_depth)
-            dr.sync_thread()
-            times["gather"] = time.perf_counter() - t0
-
-            if len(scene.emitters()) == 0:
-                warn(f"{self.plugin_name}: the scene has no emitters: the image is black")
-                vpls = None
+            frame = self.build_matrix(scene, sensor, seed, spp, progress, record, stats)
+            gp, vpls, A, spp = frame.gp, frame.vpls, frame.A, frame.spp
+            if A is None:
                 value = gp.emission
             else:
-                progress.update("VPLs", 0.0)
-                t0 = time.perf_counter()
-                region = camera_region(scene, gp)
-                vpl_seed = seed if self.vpl_seed < 0 else self.vpl_seed
-                vpls = generate_vpls(scene, self.num_vpls * self.vpl_candidates, self.max_depth,
-                                     vpl_seed, region, self.aim_share)
-                dr.sync_thread()
-                times["vpls"] = time.perf_counter() - t0
-                useful = None
-                if self.vpl_candidates > 1:
-                    progress.update("VPL importance", 0.0)
-                    pool = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
-                    vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed, self.vpl_pilot_rows)
-                    useful = selection.usefulness
-                    stats.update(selection.summary())
-                    record.add_kernel(pool.stats.by_stage)
-                    del pool  # the candidates: num_vpls x vpl_candidates VPLs
-                    release_memory()
-                    times["vpl_importance"] = selection.seconds
-                A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
-                A.progress = progress.update
+                region, useful = frame.region, frame.usefulness
                 estimate = self.solve(A, seed, stats)
                 value = gp.emission + estimate
                 record.vpls, record.vpls_direct = vpls.count, vpls.n_direct

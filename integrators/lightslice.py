@@ -9,22 +9,17 @@ import numpy as np
 from lightslice_mi.integrators.base import BASE_NAMES, ManyLightsIntegrator
 from lightslice_mi.integrators.properties import Prop, parameter_table
 
-from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.budget import CHANNEL_BYTES
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
-from lightslice_mi.lightslice.lobes import glossy_without_cone
 from lightslice_mi.lightslice.pipeline import (
     LightSliceResult,
-    cluster_columns,
-    reconstruct,
-    refine_slices,
+    Settings,
+    global_stages,
     rows_in_luminance,
-    sample_slices,
-    slice_gather_points,
     slice_size,
-    split_lobes,
+    slice_stages,
 )
 from lightslice_mi.lightslice.planning import (
     BATCH_BYTES_PER_COLUMN,
@@ -33,7 +28,6 @@ from lightslice_mi.lightslice.planning import (
     keeps_prepass,
 )
 from lightslice_mi.lightslice.refinement import PerSliceClusters
-from lightslice_mi.lightslice.resampling import Resampling
 from lightslice_mi.lightslice.slicing import Slices
 
 
@@ -114,6 +108,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)
         self.last_result: LightSliceResult | None = None
+        #: stages 4-5 (:func:`~lightslice_mi.lightslice.pipeline.slice_stages` when None)
+        self.slice_runner = None
 
     def memory_parts(self, m: int, n: int) -> dict[str, float]:
         # a kd-tree leaf holds between half and all of the slice size: at most 2 m / size slices
@@ -130,8 +126,12 @@ class LightSliceIntegrator(ManyLightsIntegrator):
                 "slices and estimate": m * 64}
 
     # ---------------------------------------------------------------------------------------------
+    @property
+    def settings(self) -> Settings:
+        return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
+                        self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates)
+
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
-        gp = A.gp
         times: dict[str, float] = {}
         stats["times"] = times
         if self.columns >= A.n:
@@ -142,39 +142,24 @@ class LightSliceIntegrator(ManyLightsIntegrator):
             stats.update(slices=0, rows=0, columns=self.columns, exact=True)
             return estimate
 
-        with timed(times, "slicing", A.progress):
-            slices, max_size = slice_gather_points(A, self.max_slice_size)
-        with timed(times, "slice_sampling", A.progress):
-            reduced = sample_slices(A, slices, seed, self.neighbors)
-        lobes = None
-        with timed(times, "lobe_setup", A.progress):
-            if self.lobes:
-                reduced, lobes = split_lobes(A, slices, reduced)
-        with timed(times, "initial_clustering", A.progress):
-            initial = cluster_columns(reduced.R, int(round(self.initial_fraction * self.columns)), seed)
-        # glossy gather points without a lobe cone resample K choices of M candidates per cluster
-        glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
-        res = Resampling(self.glossy_samples, self.glossy_candidates) if len(glossy) else Resampling()
-        release_memory()  # the refinement's batches and the reconstruction reuse nothing of the above
-        with timed(times, "refinement", A.progress):
-            clusters, k = refine_slices(reduced.R, slices, initial, self.columns, self.neighbors, seed,
-                                        gp.spp * res.draws, self.local_share)
-        release_memory()
-        estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times)
-
-        r = slices.count
+        g = global_stages(A, self.settings, seed, times)
+        # stages 4-5 here, or by the runner a distributed render installs (lightslice_mi.distributed)
+        runner = self.slice_runner or slice_stages
+        est = runner(A, g, self.settings, seed, times)
+        lobes, res = g.lobes, g.res
+        r = g.slices.count
         stats.update(
-            slices=r, rows=r, columns=self.columns, global_clusters=initial.count,
-            avg_clusters_per_slice=float(np.mean(clusters.num_clusters)) if r else 0.0,
-            max_slice_size=max_size, neighbors=k, initial_fraction=self.initial_fraction,
+            slices=r, rows=r, columns=self.columns, global_clusters=g.initial.count,
+            avg_clusters_per_slice=float(np.mean(est.num_clusters)) if r else 0.0,
+            max_slice_size=g.max_size, neighbors=est.neighbors, initial_fraction=self.initial_fraction,
             lobe_gather_points=lobes.cones.count if lobes is not None and lobes.cones is not None else 0,
-            lobe_elements=lobe_pairs, lobe_masked=lobes.masked if lobes is not None else 0,
-            glossy_gather_points=int(len(glossy)) if res.active else 0, glossy_samples=res.K,
-            glossy_candidates=res.M,
-            clustering=clusters.stats,
+            lobe_elements=est.lobe_pairs, lobe_masked=lobes.masked if lobes is not None else 0,
+            glossy_gather_points=int(len(g.glossy)) if res.active else 0, glossy_samples=res.K,
+            glossy_candidates=res.M, clustering=est.clustering,
         )
-        self.last_result = LightSliceResult(slices, reduced, initial, clusters, lobes, glossy, res)
-        return estimate
+        self.last_result = LightSliceResult(g.slices, g.reduced, g.initial, est.clusters, lobes, g.glossy,
+                                            res)
+        return est.estimate
 
     # results of the last render, for pictures and notebooks
     @property

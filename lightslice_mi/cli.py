@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lightslice", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render a scene (default: the project's default scene)")
-    r.add_argument("scene", nargs="?", default=None, help="Mitsuba 3 scene XML")
+    r.add_argument("scene", nargs="*", default=None,
+                   help="Mitsuba 3 scene XML (several: one frame each, see --frames)")
     r.add_argument("--integrator", "-i", default="lightslice",
                    help="lightslice, mrcs, lightcuts, vpl, or Mitsuba's path, direct (default: lightslice)")
     r.add_argument("--spp", type=_positive, default=None, help="samples (gather points) per pixel")
@@ -63,6 +64,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also compute the exact VPL sums on ~N pixels (tiles; same gather points and VPLs) "
                         "and report the render's error against them with a 95 %% bootstrap interval")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress display")
+    d = r.add_mutually_exclusive_group()
+    d.add_argument("--cluster", default=None, metavar="ADDRESS",
+                   help="render on the Dask scheduler at ADDRESS, e.g. tcp://host:8786 (needs the "
+                        "[distributed] extra; every worker must see the scene files)")
+    d.add_argument("--workers", type=_positive, default=None, metavar="N",
+                   help="render on a local Dask cluster of N single-thread worker processes")
+    r.add_argument("--frames", default=None, metavar="sensors|KEY=V1,V2,..|KEY=A:B",
+                   help="many frames, one task each: every sensor of the scene, or one frame per value "
+                        "of the scene parameter KEY (A:B = A..B-1); several scene files are frames too")
     add_compare_arguments(sub.add_parser("compare", help="error metrics of IMAGE against REF"))
     return parser
 
@@ -80,6 +90,15 @@ def _props(pairs: list[str]) -> dict[str, Any]:
 
 
 def render_command(args: argparse.Namespace) -> int:
+    if args.cluster or args.workers or args.frames or len(args.scene or []) > 1:
+        from lightslice_mi.distributed.cli import distributed_command
+
+        return distributed_command(args, _props(args.set))
+    args.scene = args.scene[0] if args.scene else None
+    return _render_one(args)
+
+
+def _render_one(args: argparse.Namespace) -> int:
     import mitsuba as mi
     import numpy as np
 

@@ -75,12 +75,13 @@ def load_scene(path: str | os.PathLike | None = None, resolution: tuple[int, int
     return scene
 
 
-def set_resolution(scene: mi.Scene, resolution: tuple[int, int]) -> None:
-    """Force the film of the scene's first sensor to ``resolution`` (full frame, no crop)."""
+def set_resolution(scene: mi.Scene, resolution: tuple[int, int], sensor: int = 0) -> None:
+    """Force the film of the scene's sensor ``sensor`` (default: the first) to ``resolution`` (full
+    frame, no crop)."""
     w, h = int(resolution[0]), int(resolution[1])
     if w < 1 or h < 1:
         raise LightsliceError(f"resolution must be positive, got {w}x{h}")
-    params = mi.traverse(scene.sensors()[0])
+    params = mi.traverse(scene.sensors()[sensor])
     size_keys = [k for k in params.keys() if k.endswith("film.size")]
     if not size_keys:
         raise LightsliceError("cannot change the film resolution of this sensor")

@@ -20,14 +20,16 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.kernel import PairFn, TransportMatrix, coherent_order
 from lightslice_mi.core.stats import timed
-from lightslice_mi.lightslice.clustering import initial_clusters
+from lightslice_mi.lightslice.clustering import column_norms, initial_clusters
 from lightslice_mi.lightslice.lobes import (
     LobeCones,
     cone_candidates,
     cone_groups,
     cone_sums,
+    glossy_without_cone,
     grouped_cone_sums,
     in_cone,
     in_vpl_cone,
@@ -37,7 +39,7 @@ from lightslice_mi.lightslice.lobes import (
     vpl_lobe_cones,
 )
 from lightslice_mi.lightslice.planning import use_luminance
-from lightslice_mi.lightslice.refinement import PerSliceClusters, refine_clusters
+from lightslice_mi.lightslice.refinement import PerSliceClusters, SliceSubset, refine_clusters, refine_subset
 from lightslice_mi.lightslice.resampling import Resampling, resample
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
@@ -100,7 +102,7 @@ class LightSliceResult:
     slices: Slices
     reduced: Reduced
     initial: GlobalClusters
-    clusters: PerSliceClusters
+    clusters: PerSliceClusters | None  # None where stages 4-5 ran on other machines
     lobes: LobeSplit | None
     glossy: np.ndarray  # gather points that resample (stage 5b) when ``resampling.active``
     resampling: Resampling
@@ -143,25 +145,38 @@ def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: 
     return Reduced(A.rows_tensor(reps, stage="slice_sampling", mono=mono), reps)
 
 
-def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[Reduced, LobeSplit | None]:
-    """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`): R without the VPLs in each row's
-    gather-point cone or whose VPL cone holds it; None where the scene has no such lobes."""
+def lobe_lists(A: TransportMatrix, slices: Slices) -> LobeSplit | None:
+    """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`) of gather points and of VPLs, with
+    each slice's candidate VPLs (a slice's lists depend on its own gather points only); None where the
+    scene has no such lobes."""
     cones, vc = lobe_cones(A.gp), vpl_lobe_cones(A)
     cones = cones if cones is not None and cones.count > 0 else None
     vc = vc if vc is not None and vc.count > 0 else None
     if cones is None and vc is None:
-        return reduced, None
+        return None
     r = slices.count
     split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64))
-    reps_np = np.asarray(reduced.reps).astype(np.int64)
-    R = reduced.R
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
-        R, split.masked = mask_rows(A, cones, R, reps_np, split.c_start, split.cand)
         split.group_id, split.group_slice = cone_groups(cones, split.slice_ids, r)
     if vc is not None:
         split.v_start, split.v_cand = vpl_cone_candidates(A, vc, split.slice_ids, r)
-        R, masked = mask_rows(A, vc, R, reps_np, split.v_start, split.v_cand, pred=split.in_vpl_cone(A))
+    return split
+
+
+def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[Reduced, LobeSplit | None]:
+    """:func:`lobe_lists`, and R without the VPLs in each row's gather-point cone or whose VPL cone
+    holds it."""
+    split = lobe_lists(A, slices)
+    if split is None:
+        return reduced, None
+    reps_np = np.asarray(reduced.reps).astype(np.int64)
+    R = reduced.R
+    if split.cones is not None:
+        R, split.masked = mask_rows(A, split.cones, R, reps_np, split.c_start, split.cand)
+    if split.vpl_cones is not None:
+        R, masked = mask_rows(A, split.vpl_cones, R, reps_np, split.v_start, split.v_cand,
+                              pred=split.in_vpl_cone(A))
         split.masked += masked
     return Reduced(R, reduced.reps), split
 
@@ -172,15 +187,20 @@ def cluster_columns(R: mi.TensorXf, count: int, seed: int) -> GlobalClusters:
     return GlobalClusters(assign, int(n))
 
 
+def slice_neighbors(slices: Slices, num_neighbors: int) -> np.ndarray:
+    """(r, k) the k = :func:`neighbor_count` nearest slices of every slice (their rows join L_i)."""
+    r = slices.count
+    k = neighbor_count(r, num_neighbors)
+    return neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
+
+
 def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, columns: int, num_neighbors: int,
                   seed: int, num_reps: int, local_share: float) -> tuple[PerSliceClusters, int]:
     """Step 4: per slice, split C_k^R on L_i (its rows and its neighbours') up to ``columns`` clusters,
     with ``num_reps`` representatives each; returns the clusters and the neighbour count used."""
-    r = slices.count
-    k = neighbor_count(r, num_neighbors)
-    nb = neighbors(slices.centers, k) if k > 0 else np.zeros((r, 0), np.int64)
+    nb = slice_neighbors(slices, num_neighbors)
     return refine_clusters(R, nb, initial.assign, columns, seed, num_reps=num_reps,
-                           local_share=local_share), k
+                           local_share=local_share), nb.shape[1]
 
 
 def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
@@ -263,3 +283,154 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
             resample(A, glossy, slice_id, rep_col, rep_w, c_max, s, res, seed, estimate, INVALID_SLICE,
                      exclude=in_vc)
     return estimate, lobe_pairs
+
+
+# -- the whole pipeline, and its per-slice half on some slices ------------------------------------
+@dataclass(frozen=True)
+class Settings:
+    """The ``lightslice`` plugin's properties that the stages read."""
+
+    columns: int
+    max_slice_size: int
+    neighbors: int
+    initial_fraction: float
+    local_share: float
+    lobes: bool
+    glossy_samples: int
+    glossy_candidates: int
+
+    def resampling(self, glossy: np.ndarray) -> Resampling:
+        """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
+        return Resampling(self.glossy_samples, self.glossy_candidates) if len(glossy) else Resampling()
+
+
+@dataclass
+class GlobalStages:
+    """Stages 1-3, which need every gather point or every row of R: the slices S_i (largest
+    ``max_size``), R (lobe-masked), the lobe lists, the clusters C_k^R, and the glossy gather points
+    with how they resample."""
+
+    slices: Slices
+    max_size: int
+    reduced: Reduced
+    lobes: LobeSplit | None
+    initial: GlobalClusters
+    glossy: np.ndarray
+    res: Resampling
+
+
+@dataclass
+class SliceEstimate:
+    """Stages 4-5 on some slices: the estimate of their gather points' row sums, the clusters with a
+    representative per slice, the neighbour count k, the lobe pairs summed exactly, the refinement's
+    counters, and the clusters themselves (pictures; None where the slices ran elsewhere)."""
+
+    estimate: mi.Spectrum
+    num_clusters: np.ndarray
+    neighbors: int
+    lobe_pairs: int
+    clustering: dict
+    clusters: PerSliceClusters | None = None
+
+
+def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict[str, float]) -> GlobalStages:
+    """Steps 1-3: slicing, slice sampling (R), the lobe split, the initial clustering."""
+    with timed(times, "slicing", A.progress):
+        slices, max_size = slice_gather_points(A, settings.max_slice_size)
+    with timed(times, "slice_sampling", A.progress):
+        reduced = sample_slices(A, slices, seed, settings.neighbors)
+    lobes = None
+    with timed(times, "lobe_setup", A.progress):
+        if settings.lobes:
+            reduced, lobes = split_lobes(A, slices, reduced)
+    with timed(times, "initial_clustering", A.progress):
+        initial = cluster_columns(reduced.R, int(round(settings.initial_fraction * settings.columns)), seed)
+    # glossy gather points without a lobe cone resample K choices of M candidates per cluster
+    glossy = glossy_without_cone(A.gp, lobes.cones if lobes is not None else None)
+    return GlobalStages(slices, max_size, reduced, lobes, initial, glossy, settings.resampling(glossy))
+
+
+def slice_stages(A: TransportMatrix, g: GlobalStages, settings: Settings, seed: int,
+                 times: dict[str, float]) -> SliceEstimate:
+    """Steps 4-5 on every slice: refinement, then reconstruction (lobe sums and 5b included)."""
+    release_memory()  # the refinement's batches and the reconstruction reuse nothing of stages 1-3
+    with timed(times, "refinement", A.progress):
+        clusters, k = refine_slices(g.reduced.R, g.slices, g.initial, settings.columns, settings.neighbors,
+                                    seed, A.gp.spp * g.res.draws, settings.local_share)
+    release_memory()
+    estimate, lobe_pairs = reconstruct(A, g.slices, clusters, g.glossy, g.res, g.lobes, seed, times)
+    return SliceEstimate(estimate, clusters.num_clusters, k, lobe_pairs, clusters.stats, clusters)
+
+
+@dataclass
+class SliceTask:
+    """Steps 4-5's input for the slices ``subset.slice_ids`` (consecutive ids) of a frame: their
+    gather points slice by slice (``gather_points``, ``sizes`` per slice), the rows of R their local
+    matrices use (``rows``, u x n x C, numpy) with each slice's L_i as indices into them
+    (``local_rows``, its own row first), and the global clusters C_k^R (``assign``)."""
+
+    subset: SliceSubset
+    gather_points: np.ndarray
+    sizes: np.ndarray
+    rows: np.ndarray
+    local_rows: np.ndarray
+    assign: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in (self.gather_points, self.sizes, self.rows, self.local_rows,
+                                          self.assign, self.subset.slice_ids, self.subset.column_norms)))
+
+
+def make_tasks(g: GlobalStages, settings: Settings, count: int) -> list[SliceTask]:
+    """The slices in at most ``count`` tasks of consecutive slice ids (the kd-tree's order, so a task's
+    slices are neighbours and share rows of L_i) with about equal numbers of gather points."""
+    slices = g.slices
+    r = slices.count
+    nb = slice_neighbors(slices, settings.neighbors)
+    L = np.concatenate([np.arange(r)[:, None], nb.astype(np.int64)], axis=1)
+    R = g.reduced.R.numpy()
+    norms = np.asarray(column_norms(g.reduced.R), np.float32)
+    assign = np.asarray(g.initial.assign, np.uint32)
+    order = np.asarray(slices.order, np.uint32)
+    offsets = np.asarray(slices.offsets, np.int64)
+    sizes = np.asarray(slices.sizes, np.int64)
+    ends = np.searchsorted(np.cumsum(sizes), np.linspace(0, sizes.sum(), max(1, count) + 1)[1:-1])
+    bounds = np.unique(np.concatenate([[0], ends + 1, [r]]).clip(0, r))
+    tasks = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        used = np.unique(L[a:b])
+        tasks.append(SliceTask(SliceSubset(np.arange(a, b), r, norms), order[offsets[a]:offsets[b]],
+                               sizes[a:b].astype(np.uint32), R[used], np.searchsorted(used, L[a:b]), assign))
+    return tasks
+
+
+def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: int,
+                times: dict[str, float]) -> tuple[np.ndarray, SliceEstimate]:
+    """Steps 4-5 for one :class:`SliceTask` on a rebuilt copy of the frame's A (a worker's): returns
+    the values (C x len(gather_points), numpy, in the task's order), which are those
+    :func:`slice_stages` gives the same gather points, and the task's :class:`SliceEstimate`."""
+    gp = A.gp
+    b = len(task.subset.slice_ids)
+    # the task's slices renumbered 0 .. b - 1; every other gather point is outside the task
+    local = np.full(gp.m, INVALID_SLICE, np.uint32)
+    local[task.gather_points] = np.repeat(np.arange(b, dtype=np.uint32), task.sizes)
+    offsets = np.concatenate([[0], np.cumsum(task.sizes.astype(np.int64))])
+    slices = Slices(mi.UInt32(local), b, np.zeros((b, 6)), task.sizes.astype(np.int64),
+                    mi.UInt32(task.gather_points), offsets)
+    lobes = None
+    with timed(times, "lobe_setup"):
+        if settings.lobes:
+            lobes = lobe_lists(A, slices)
+    glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
+    res = settings.resampling(glossy)  # decided on the whole frame's gather points, as stage 3 does
+    glossy = glossy[local[glossy] != INVALID_SLICE]
+    with timed(times, "refinement"):
+        clusters = refine_subset(mi.TensorXf(task.rows), task.local_rows, task.subset, mi.UInt32(task.assign),
+                                 settings.columns, seed, gp.spp * res.draws, settings.local_share)
+    release_memory()
+    estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times)
+    values = np.asarray(dr.gather(type(estimate), estimate, mi.UInt32(task.gather_points)))
+    est = SliceEstimate(estimate, clusters.num_clusters, task.local_rows.shape[1] - 1, lobe_pairs,
+                        clusters.stats)
+    return np.ascontiguousarray(values, np.float32), est

@@ -66,12 +66,13 @@ class GlobalColumns:
 
 
 def prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False,
-                   used_rows: np.ndarray | None = None) -> GlobalColumns:
+                   used_rows: np.ndarray | None = None, gnorm: mi.Float | None = None) -> GlobalColumns:
     """The shared record for refining the columns of R from the clusters ``assign``.
 
     ``used_rows``: the rows of R that the local matrices use (default: all); the record's row j is
     R's row ``used_rows[j]``. An R of luminance (C = 1) has one coordinate per row whatever
-    ``luminance`` says; an RGB R has three, or their luminance with ``luminance``.
+    ``luminance`` says; an RGB R has three, or their luminance with ``luminance``. ``gnorm``: the
+    column norms ||R_j|| when R holds only some rows of the whole reduced matrix.
     """
     r, n = check_reduced(R)
     C = channels(R)
@@ -84,7 +85,7 @@ def prepare_global(R: mi.TensorXf, assign: mi.UInt32, luminance: bool = False,
     if (counts == 0).any():
         raise LightsliceError(
             "clustering: assign must use contiguous cluster ids 0..count-1 (some are empty)")
-    gnorm = column_norms(R)
+    gnorm = column_norms(R) if gnorm is None else mi.Float(gnorm)
     order = dr.argsort(assign)  # stable: within a cluster, columns stay in index order
     g_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     gq = dr.gather(mi.UInt32, assign, order)

@@ -120,8 +120,11 @@ class Batch:
 
     def __init__(self, gl: GlobalColumns, slices_b: np.ndarray, n_slices: int, rows_b: np.ndarray,
                  budget: int, seed: int, nbins: int, min_share: float, sample: int, stats: dict, pre=None,
-                 local_share: float = 0.0):
+                 local_share: float = 0.0, ids_b: np.ndarray | None = None):
+        # slices_b: the batch's output positions; ids_b: their ids among all n_slices slices, which key
+        # the random numbers (a subset of the slices is refined as in the whole)
         self.gl, self.slices_b, self.n_slices = gl, slices_b, n_slices
+        self.ids_b = slices_b if ids_b is None else ids_b
         self.local_share = float(local_share)
         self.budget, self.seed, self.nbins, self.stats = budget, int(seed), int(nbins), stats
         self.sample = int(sample)
@@ -301,7 +304,7 @@ class Batch:
         """Phase 1: the split line of every cluster, through two columns drawn with probability
         proportional to ||L_p|| (to the cluster's mean when both have one direction)  [sync 1]."""
         dim, A = self.dim, len(act)
-        uu = numpy_rng(self.seed, Stream.REFINEMENT, step).random((self.n_slices, 2))[self.slices_b[act]]
+        uu = numpy_rng(self.seed, Stream.REFINEMENT, step).random((self.n_slices, 2))[self.ids_b[act]]
         ab = dr.gather(mi.UInt32, rg.eT, draw_two(rg.wT, rg.seg_start, rg.nz, uu, self.n))
         words = [self.cP.word(ab, m) for m in range(self.npk)]
         dr.eval(words)
@@ -493,6 +496,17 @@ class Batch:
         return to_np(a_out).reshape(B, n).copy()
 
 
+@dataclass(frozen=True)
+class SliceSubset:
+    """Some slices of a render refined on their own (e.g. one distributed task): their ``slice_ids``
+    among all ``count`` slices, and the norms ||R_j|| of the whole R (the draw probabilities need them;
+    the task holds only the rows of R its local matrices use)."""
+
+    slice_ids: np.ndarray
+    count: int
+    column_norms: np.ndarray
+
+
 def new_stats() -> dict:
     return {"steps": 0, "entries_visited": 0, "t_setup": 0.0, "t_refine": 0.0, "t_reps": 0.0, "batches": 0}
 
@@ -510,17 +524,19 @@ def check_num_reps(num_reps: int, seed) -> int:
 def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: int, seed: int,
                 num_reps: int, batch_slices: int | None, nbins: int = DEFAULT_BINS, want_assign: bool = False,
                 min_share: float = 0.0, sample: int = 0, local_share: float = 0.0,
-                luminance: bool = False) -> PerSliceClusters:
+                luminance: bool = False, subset: SliceSubset | None = None) -> PerSliceClusters:
     """Refine every slice (rows[i]: the rows of R forming L_i) from the clusters ``assign`` to
     ``budget`` clusters, in batches of slices (planned from the memory budget when ``batch_slices`` is
     None), and draw ``num_reps`` representatives per cluster; the driver behind
-    :func:`refine_clusters` and MRCS's global split and representatives."""
+    :func:`refine_clusters` and MRCS's global split and representatives. With ``subset``, R holds
+    only some rows of the whole reduced matrix and ``rows`` only some of its slices
+    (:func:`refine_subset`)."""
     t0 = time.perf_counter()
     stats = new_stats()
     # the local matrices need only the rows the slices use (MRCS's representatives: none of them)
     used = np.unique(rows)
     rows = np.searchsorted(used, rows)
-    gl = prepare_global(R, assign, luminance, used)
+    gl = prepare_global(R, assign, luminance, used, None if subset is None else subset.column_norms)
     stats["t_prepare"] = time.perf_counter() - t0
     nsl = rows.shape[0]
     c_alloc = max(1, min(max(int(budget), gl.rep_init), gl.n_pos))
@@ -543,8 +559,9 @@ def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: 
     num_cl = np.zeros(nsl, np.int64)
     assignment = np.zeros((nsl, gl.n), np.uint32) if want_assign else None
     for a, b in batches:
-        batch = Batch(gl, np.arange(a, b), nsl, rows[a:b], int(budget), seed, nbins, min_share, sample,
-                       stats, pre(a, b), local_share)
+        ids = None if subset is None else subset.slice_ids[a:b]
+        batch = Batch(gl, np.arange(a, b), nsl if subset is None else subset.count, rows[a:b], int(budget),
+                      seed, nbins, min_share, sample, stats, pre(a, b), local_share, ids)
         batch.refine()
         if want_assign:
             assignment[a:b] = batch.assignment()
@@ -628,3 +645,25 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
                        batch_slices=batch_slices, nbins=int(nbins), want_assign=return_assignment,
                        min_share=float(min_local_share), sample=int(cut_sample),
                        local_share=float(local_share), luminance=use_luminance(luminance, rows.shape[1]))
+
+
+def refine_subset(R_rows: mi.TensorXf, local_rows: np.ndarray, subset: SliceSubset, assign: mi.UInt32,
+                  num_clusters_per_slice: int, seed: int, num_reps: int = 1,
+                  local_share: float = 0.0) -> PerSliceClusters:
+    """:func:`refine_clusters` for the slices ``subset.slice_ids`` only, from the rows of R their local
+    matrices use: ``local_rows[b]`` lists slice b's rows L_i (its own first, then its neighbours') as
+    indices into ``R_rows``. Slice b's clusters and representatives are those the whole render gives
+    slice ``subset.slice_ids[b]`` (random numbers are keyed by the slice's id), in output slot b."""
+    check_reduced(R_rows)
+    rows = np.asarray(local_rows, np.int64)
+    ids = np.asarray(subset.slice_ids, np.int64)
+    if rows.ndim != 2 or rows.shape[0] != len(ids):
+        raise LightsliceError(
+            f"refine_subset: local_rows must have shape ({len(ids)}, k + 1), got {rows.shape}")
+    if len(ids) and (ids.min() < 0 or ids.max() >= subset.count):
+        raise LightsliceError(f"refine_subset: slice ids must lie in 0..{subset.count - 1}")
+    return run_batches(R_rows, rows, assign, budget=int(num_clusters_per_slice), seed=seed,
+                       num_reps=check_num_reps(num_reps, seed), batch_slices=None,
+                       min_share=DEFAULT_MIN_LOCAL_SHARE, sample=DEFAULT_CUT_SAMPLE,
+                       local_share=float(local_share), luminance=use_luminance(None, rows.shape[1]),
+                       subset=subset)

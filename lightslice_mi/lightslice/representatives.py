@@ -80,7 +80,8 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
         cidx = lane // num_reps
         t = lane - cidx * num_reps
         gslice = batch.slices_b[bi]
-        key_np = (gslice.astype(np.uint64) << np.uint64(40)) | (ki.astype(np.uint64) << np.uint64(16))
+        key_np = ((batch.ids_b[bi].astype(np.uint64) << np.uint64(40))
+                  | (ki.astype(np.uint64) << np.uint64(16)))
         uu = uniform64(dr.gather(mi.UInt64, mi.UInt64(key_np), cidx) | mi.UInt64(t), batch.seed)
         beg = dr.gather(mi.UInt64, mi.UInt64(P_beg[bi, ki]), cidx)
         wcl = dr.gather(mi.UInt64, mi.UInt64(Wc[bi, ki]), cidx)
