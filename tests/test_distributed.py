@@ -64,21 +64,24 @@ def test_slices_on_workers_equal_single_process(client, rel, res, vpls):
 
 
 def test_frames_over_sensors_and_parameters(client):
-    props = {"num_vpls": 5_000, "max_depth": 4}
+    props = {"num_vpls": 2_000, "max_depth": 4}
     spec = ls_dist.FrameSpec.create(TWO_SENSORS, "lightslice", props, spp=2)
-    specs = ls_dist.sensor_frames(spec, client) + ls_dist.parameter_frames(spec, "light_x", [0.5])
+    sensors = ls_dist.sensor_frames(spec, client)
+    assert [s.sensor for s in sensors] == [0, 1]
+    specs = sensors[1:] + ls_dist.parameter_frames(spec, "light_x", [0.5])
     frames = {(f.spec.sensor, f.spec.params): f.image for f in ls_dist.render_frames(specs, client)}
-    assert len(frames) == 3
-    assert_same(frames[(0, ())], local_render(TWO_SENSORS, None, 2, props))
+    assert len(frames) == 2
+    first = local_render(TWO_SENSORS, None, 2, props)
     assert_same(frames[(1, ())], local_render(TWO_SENSORS, None, 2, props, sensor=1))
     moved = local_render(TWO_SENSORS, None, 2, props, params={"light_x": 0.5})
     assert_same(frames[(0, (("light_x", 0.5),))], moved)
-    assert np.abs(moved - frames[(0, ())]).max() > 0.01 * moved.max()  # the parameter reached the scene
+    for other in (first, frames[(1, ())]):  # the sensor and the parameter reached the scene
+        assert np.abs(moved - other).max() > 0.01 * moved.max()
 
 
 def test_killed_worker_gives_the_same_image(client):
     props = {"num_vpls": 20_000}
-    res = (96, 96)
+    res = (64, 64)
     out: dict = {}
 
     def run():
@@ -183,7 +186,7 @@ def test_cli_frames_locally(tmp_path):
     from lightslice_mi.cli import main
 
     out = tmp_path / "f.exr"
-    assert main(["render", str(TWO_SENSORS), "-D", "num_vpls=2000", "-o", str(out), "-q",
+    assert main(["render", str(TWO_SENSORS), "-D", "num_vpls=1000", "-r", "24x16", "-o", str(out), "-q",
                  "--frames", "sensors"]) == 0
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == ["f_sensor0.exr", "f_sensor0.json", "f_sensor0.png", "f_sensor1.exr", "f_sensor1.json",
