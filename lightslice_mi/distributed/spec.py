@@ -73,36 +73,42 @@ class FrameSpec:
     def with_(self, **changes: Any) -> FrameSpec:
         return replace(self, **changes)
 
-    def load(self):
-        """(scene, integrator) as the spec describes them; one-line errors for what a user can fix."""
+    @property
+    def scene_key(self) -> tuple:
+        """What the loaded scene depends on (frames that differ only in sensor, seed or integrator
+        properties other than ``max_depth`` share one load)."""
+        return (self.scene, self.scene_hash, self.params, self.resolution, self.spp, self.variant,
+                dict(self.props).get("max_depth", 8))
+
+    def load(self, cached=None):
+        """(scene, integrator) as the spec describes them; one-line errors for what a user can fix.
+        ``cached``: a scene loaded for a spec with the same :attr:`scene_key`, used instead of a load."""
         import mitsuba as mi
 
-        from lightslice_mi.scene import load_scene, make_integrator
+        from lightslice_mi.scene import declared_parameters, load_scene, make_integrator, set_resolution
 
         if self.variant and mi.variant() != self.variant:
             mi.set_variant(self.variant)
         path = Path(self.scene)
-        if not path.is_file():
-            raise LightsliceError(f"cannot read scene file {path} on {host_name()}")
-        if self.scene_hash and file_hash(path) != self.scene_hash:
-            raise LightsliceError(f"scene file {path} on {host_name()} differs from the client's copy "
-                                  "(sha256 mismatch): give every machine the same files")
-        from lightslice_mi.scene import declared_parameters
-
-        declared = declared_parameters(path)
-        for key in dict(self.params):
-            if key not in declared:
-                raise LightsliceError(f"scene {path} declares no parameter {key!r} "
-                                      f"(it declares: {', '.join(sorted(declared)) or 'none'})")
-        params = {"max_depth": dict(self.props).get("max_depth", 8), "integrator": "path",
-                  **dict(self.params)}
-        scene = load_scene(path, resolution=self.resolution, spp=self.spp, params=params)
+        scene = cached
+        if scene is None:
+            if not path.is_file():
+                raise LightsliceError(f"cannot read scene file {path} on {host_name()}")
+            if self.scene_hash and file_hash(path) != self.scene_hash:
+                raise LightsliceError(f"scene file {path} on {host_name()} differs from the client's copy "
+                                      "(sha256 mismatch): give every machine the same files")
+            declared = declared_parameters(path)
+            for key in dict(self.params):
+                if key not in declared:
+                    raise LightsliceError(f"scene {path} declares no parameter {key!r} "
+                                          f"(it declares: {', '.join(sorted(declared)) or 'none'})")
+            params = {"max_depth": dict(self.props).get("max_depth", 8), "integrator": "path",
+                      **dict(self.params)}
+            scene = load_scene(path, resolution=self.resolution, spp=self.spp, params=params)
         if not 0 <= self.sensor < len(scene.sensors()):
             raise LightsliceError(
                 f"scene {path} has {len(scene.sensors())} sensor(s), no sensor {self.sensor}")
         if self.resolution is not None and self.sensor != 0:
-            from lightslice_mi.scene import set_resolution
-
             set_resolution(scene, self.resolution, self.sensor)
         return scene, make_integrator(self.integrator, dict(self.props))
 

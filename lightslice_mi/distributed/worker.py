@@ -8,6 +8,7 @@ oversubscribe the cores that Dr.Jit already uses.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -35,6 +36,23 @@ class Prepared:
 
 
 _PREPARED: Prepared | None = None
+#: The last scene this worker loaded, by :attr:`FrameSpec.scene_key` (frames of one scene share it).
+_SCENE: tuple[tuple, Any] | None = None
+
+
+def _load(spec: FrameSpec):
+    """(scene, integrator) of ``spec``, the scene loaded once for all frames that share it."""
+    global _SCENE
+    try:
+        key = (spec.scene_key, os.stat(spec.scene).st_mtime_ns)  # an edited file is loaded again
+    except OSError:
+        key = None
+    cached = _SCENE[1] if _SCENE is not None and key is not None and _SCENE[0] == key else None
+    if cached is None:
+        _SCENE = None
+    scene, integrator = spec.load(cached)
+    _SCENE = (key, scene)
+    return scene, integrator
 
 
 def _setup() -> None:
@@ -72,7 +90,7 @@ def _prepared(spec: FrameSpec) -> Prepared:
     _PREPARED = None
     release_memory()
     t0 = time.perf_counter()
-    scene, integrator = spec.load()
+    scene, integrator = _load(spec)
     sensor = scene.sensors()[spec.sensor]
     with dr.suspend_grad():
         frame = integrator.build_matrix(scene, sensor, spec.seed, spec.spp_of(scene))
@@ -133,7 +151,7 @@ def run_frame(spec: FrameSpec) -> tuple[np.ndarray, dict[str, Any]]:
         _PREPARED = None  # a whole frame needs the memory more than a kept A
         release_memory()
         t0 = time.perf_counter()
-        scene, integrator = spec.load()
+        scene, integrator = _load(spec)
         spp = spec.spp_of(scene)
         if hasattr(integrator, "last_stats"):
             image = integrator.render(scene, sensor=spec.sensor, seed=spec.seed, spp=spp)
@@ -154,7 +172,7 @@ def count_sensors(spec: FrameSpec) -> int:
     """How many sensors the worker's copy of the scene has (frames over sensors, scene not local)."""
     with _LOCK:
         _setup()
-        scene, _ = spec.load()
+        scene, _ = _load(spec)
         return len(scene.sensors())
 
 
