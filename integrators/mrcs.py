@@ -87,7 +87,7 @@ class MRCSIntegrator(ManyLightsIntegrator):
             return dr.gather(mi.UInt32, rep_col, slot), w, w > 0
 
         order = coherent_order(s, None, np.asarray(gp.valid))
-        estimate = A.accumulate(c_max, pairs, stage="columns", order=order) if c_max > 0 \
+        estimate = A.accumulate_rows(c_max, pairs, order, stage="columns") if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
         times["columns"] = time.perf_counter() - t0
 

@@ -37,6 +37,10 @@ DEFAULT_CHUNK = 1 << 23
 #: Fewest rows in a tile of :meth:`TransportMatrix.accumulate`: runs of rows long enough to fill
 #: SIMD packets with rays towards one column.
 MIN_TILE_ROWS = 256
+#: Lanes per launch of :meth:`TransportMatrix.accumulate_rows`, and fewest lanes of a launch (a lane is
+#: a row and a run of its slots): enough blocks for every thread.
+ROWS_PER_LAUNCH = 1 << 18
+MIN_LANES = 1 << 17
 
 PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
 #: (row, slot) -> (weighted value, mask): a stage's own evaluation of its slots (see ``accumulate``).
@@ -336,6 +340,64 @@ class TransportMatrix:
         self.stats.add(stage, requested, time.perf_counter() - t0)
         return out
 
+    def accumulate_rows(self, cols_per_row: int, pairs: PairFn, order: mi.UInt32 | None = None,
+                        stage: str = "elements", out: mi.Spectrum | None = None) -> mi.Spectrum:
+        """:meth:`accumulate` with the slots in a loop inside the kernel: one lane per row of ``order``
+        (default: every row) and run of its slots, so the row's data (:meth:`row`) is gathered once
+        for all its columns and its sum stays in a register (no per-element buffer).
+
+        Consecutive lanes are consecutive rows at the same slot, so where rows share their k-th
+        column (a slice's gather points of one sample, :func:`coherent_order`; every row in a brute
+        force) a SIMD packet's shadow rays at each step leave from nearby points towards one VPL.
+        With fewer rows than ``MIN_LANES`` the slots are split into runs, one lane each, so that every
+        thread has work; the runs' sums are added in order. The result does not depend on thread timing.
+        """
+        count = self.m if order is None else dr.width(order)
+        out = dr.zeros(mi.Spectrum, self.m) if out is None else out
+        if count == 0 or cols_per_row == 0:
+            return out
+        t0 = time.perf_counter()
+        requested = 0
+        runs = max(1, min(cols_per_row, -(-MIN_LANES // count)))
+        per_run = -(-cols_per_row // runs)
+        rows_per_launch = max(1, ROWS_PER_LAUNCH // runs)
+        for r0 in range(0, count, rows_per_launch):
+            cur = min(rows_per_launch, count - r0)
+            lane = dr.arange(mi.UInt32, cur * runs)
+            run = lane // dr.opaque(mi.UInt32, cur)
+            pos = lane - run * dr.opaque(mi.UInt32, cur) + dr.opaque(mi.UInt32, r0)
+            i = pos if order is None else dr.gather(mi.UInt32, order, pos)
+            k0 = run * dr.opaque(mi.UInt32, per_run)
+            k1 = dr.minimum(k0 + dr.opaque(mi.UInt32, per_run), dr.opaque(mi.UInt32, cols_per_row))
+            row = self.row(i)
+
+            def body(k, acc, hits, i=i, row=row):
+                j, w, ok = pairs(i, k)
+                value, _ = self.element_at(row, j, ok)
+                return k + 1, acc + value * w, hits + dr.select(ok, mi.UInt32(1), mi.UInt32(0))
+
+            width = cur * runs
+            state = (mi.UInt32(k0), dr.zeros(mi.Spectrum, width), dr.zeros(mi.UInt32, width))
+            _, acc, hits = dr.while_loop(state, lambda k, *_, k1=k1: k < k1, body)
+            if runs > 1:  # run-major lanes: re-read row by row, then sum each row's runs in order
+                dr.eval(acc)
+                rl = dr.arange(mi.UInt32, width)
+                rr = rl // dr.opaque(mi.UInt32, runs)
+                src = (rl - rr * dr.opaque(mi.UInt32, runs)) * dr.opaque(mi.UInt32, cur) + rr
+                acc = dr.block_reduce(dr.ReduceOp.Add, dr.gather(mi.Spectrum, acc, src), runs,
+                                      mode="symbolic")
+                i = dr.gather(mi.UInt32, i, dr.arange(mi.UInt32, cur))
+            dr.scatter_reduce(dr.ReduceOp.Add, out, acc, i)
+            total = dr.sum(hits, mode="evaluated")
+            dr.eval(out, total)
+            requested += int(total[0]) if dr.width(total) else 0
+            if self.progress is not None:
+                dr.sync_thread()
+                self.progress(stage, (r0 + cur) / count)
+        dr.sync_thread()
+        self.stats.add(stage, requested, time.perf_counter() - t0)
+        return out
+
     def _lane_tiles(self, count: int, cols: int, order: mi.UInt32 | None, slot_major: bool):
         """Tiles of at most ``chunk`` (row, slot) lanes for :meth:`accumulate`.
 
@@ -365,15 +427,14 @@ class TransportMatrix:
                 i = pos if order is None else dr.gather(mi.UInt32, order, pos)
                 yield Tile(local, pos, i, k + dr.opaque(mi.UInt32, k0), cur_k, src, r0 + cur_r)
 
-    def row_sums(self, stage: str = "brute_force", slot_major: bool = True) -> mi.Spectrum:
-        """Exact I(i) = sum_j A(i, j) for all rows (the reference); ``slot_major=False`` where the rows
-        are scattered over the image (see :meth:`accumulate`)."""
+    def row_sums(self, stage: str = "brute_force") -> mi.Spectrum:
+        """Exact I(i) = sum_j A(i, j) for all rows (the reference)."""
         n = self.n
 
         def pairs(i, k):
             return k, mi.Float(1.0), k < n
 
-        return self.accumulate(n, pairs, stage=stage, slot_major=slot_major)
+        return self.accumulate_rows(n, pairs, stage=stage)
 
     def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows", mono: bool = False) -> mi.TensorXf:
         """Full rows A(row_idx, :) as a device tensor of shape (r, n, C): C = 3 (RGB), or 1 (a mono

@@ -154,7 +154,7 @@ def subset_reference(integrator, scene: mi.Scene, subset: PixelSubset, sensor: i
     rays = 0
     if vpls is not None and vpls.count and len(rows):
         A = TransportMatrix(scene, sub, vpls, integrator.clamp, integrator.max_depth)
-        value = value + A.row_sums(STAGE, slot_major=False)  # the subset's rows are scattered
+        value = value + A.row_sums(STAGE)
         rays = A.stats.by_stage[STAGE][0]
     film.prepare([])
     image = np.array(splat(film, sub, value), dtype=np.float64)[..., :3]

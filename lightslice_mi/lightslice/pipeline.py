@@ -260,7 +260,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
     pairs, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes)
     with timed(times, "reconstruction"):
-        estimate = A.accumulate(c_max, pairs, stage="reconstruction", order=order) if c_max > 0 \
+        estimate = A.accumulate_rows(c_max, pairs, order, stage="reconstruction") if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
     lobe_pairs = 0
     if cones is not None:
