@@ -62,7 +62,7 @@ def kernel_elements(A: TransportMatrix, rows: int) -> tuple[int, float]:
     def pairs(i, k):
         return k, mi.Float(1.0), k < n
 
-    A.accumulate(n, pairs, rows=rows, stage="bench")
+    A.accumulate_rows(n, pairs, dr.arange(mi.UInt32, rows), stage="bench")
     return rows * n, A.stats.seconds - before
 
 
@@ -115,12 +115,21 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int) -> list
     for name, rows in (("coherent (slice, sample) order", order), ("image order", None)):
         secs = {}
         few = min(1024, dr.width(order))
+        rows = dr.arange(mi.UInt32, A.m) if rows is None else rows
+        head = dr.gather(mi.UInt32, rows, dr.arange(mi.UInt32, few))
+
+        def run(raw: bool, rows: mi.UInt32) -> None:
+            # the element kernel as the reconstruction runs it; bare rays through the tiled driver
+            if raw:
+                A.accumulate(c_max, pairs, order=rows, raw=True)
+            else:
+                A.accumulate_rows(c_max, pairs, rows)
+
         for raw in (False, True):  # compile first, on a few rows
-            head = None if rows is None else dr.gather(mi.UInt32, rows, dr.arange(mi.UInt32, few))
-            A.accumulate(c_max, pairs, rows=few if rows is None else None, raw=raw, order=head)
+            run(raw, head)
         for raw in (False, True):
             A.stats = type(A.stats)()
-            secs[raw] = _timed(lambda raw=raw, rows=rows: A.accumulate(c_max, pairs, order=rows, raw=raw))
+            secs[raw] = _timed(lambda raw=raw, rows=rows: run(raw, rows))
         n = A.stats.elements
         out.append({**base, "stage": "reconstruction", "order": name, "pairs": n,
                     "element_M_s": n / secs[False] / 1e6, "raw_M_s": n / secs[True] / 1e6,
