@@ -15,7 +15,7 @@ import time
 import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -122,7 +122,7 @@ class Traffic:
     by_worker: dict = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items()}
+        return asdict(self)
 
 
 class SliceRunner:
@@ -175,13 +175,8 @@ class SliceRunner:
         dist = _distributed()
         try:
             for f in self._prepare:
-                rep = _result(f, "rebuilding the frame on a worker")
-                tr.prepare_seconds.append(rep["seconds"])
-                if rep["hash"] != digest:
-                    raise LightsliceError(
-                        f"{rep['worker']} rebuilt different gather points or VPLs than the client for "
-                        f"{self.spec.scene} (hash {rep['hash'][:12]} against {digest[:12]}): client and "
-                        "workers must run the same versions on the same scene files")
+                # every slice task checks its worker's matrix hash against ``digest``
+                tr.prepare_seconds.append(_result(f, "rebuilding the frame on a worker")["seconds"])
             estimate = dr.zeros(mi.Spectrum, A.gp.m)
             infos: list[dict] = [None] * len(futures)
             done = 0

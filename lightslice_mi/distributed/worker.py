@@ -100,11 +100,11 @@ def _prepared(spec: FrameSpec) -> Prepared:
 
 
 def prepare(spec: FrameSpec) -> dict[str, Any]:
-    """Rebuild the frame ahead of its slice tasks; returns this worker's matrix hash."""
+    """Rebuild the frame ahead of its slice tasks (the tasks check its hash); returns the time taken."""
     with _LOCK:
         _setup()
         p = _prepared(spec)
-        return {"worker": host_name(), "hash": p.digest, "seconds": p.seconds}
+        return {"worker": host_name(), "seconds": p.seconds}
 
 
 def run_slices(spec: FrameSpec, digest: str, task, assign: np.ndarray, norms: np.ndarray,
