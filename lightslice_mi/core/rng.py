@@ -50,3 +50,45 @@ def pcg32(seed: int, size: int, stream: int) -> mi.PCG32:
 def numpy_rng(seed: int, stream: int, *extra: int) -> np.random.Generator:
     """A numpy generator for host-side draws of one stream."""
     return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(stream), *extra])
+
+
+#: Sobol' primitive polynomials and initial direction numbers (s, a, m_1 .. m_s) of dimensions 2-10,
+#: from Joe and Kuo's new-joe-kuo-6.21201 table; dimension 1 is the van der Corput sequence.
+_SOBOL_TABLE = ((1, 0, (1,)), (2, 1, (1, 3)), (3, 1, (1, 3, 1)), (3, 2, (1, 1, 1)), (4, 1, (1, 1, 3, 3)),
+                (4, 4, (1, 3, 5, 13)), (5, 2, (1, 1, 5, 5, 17)), (5, 4, (1, 1, 5, 5, 5)),
+                (5, 7, (1, 1, 7, 11, 19)))
+
+
+def _sobol_directions() -> list[list[int]]:
+    dirs = [[1 << (31 - k) for k in range(32)]]
+    for s, a, m in _SOBOL_TABLE:
+        v = [m[k] << (31 - k) for k in range(s)]
+        for k in range(s, 32):
+            x = v[k - s] ^ (v[k - s] >> s)
+            for t in range(1, s):
+                if (a >> (s - 1 - t)) & 1:
+                    x ^= v[k - t]
+            v.append(x)
+        dirs.append(v)
+    return dirs
+
+
+SOBOL_DIRECTIONS = _sobol_directions()
+
+
+def sobol(seed: int, stream: int, size: int, dims: int) -> list[mi.Float]:
+    """The first ``size`` points of the ``dims``-dimensional Sobol' sequence (dims <= 10), each
+    dimension with its own random digital shift (an XOR drawn from (seed, stream)): every point is
+    uniform, so estimators stay unbiased, and the set is a randomised (t, s)-net prefix, stratified in
+    every dimension and jointly."""
+    if dims > len(SOBOL_DIRECTIONS):
+        raise ValueError(f"sobol: at most {len(SOBOL_DIRECTIONS)} dimensions, got {dims}")
+    shifts = numpy_rng(seed, stream, 0x50B).integers(0, 2**32, size=dims)
+    index = dr.arange(mi.UInt32, size)
+    out = []
+    for d in range(dims):
+        x = dr.opaque(mi.UInt32, int(shifts[d]), size)
+        for b, v in enumerate(SOBOL_DIRECTIONS[d]):
+            x = x ^ dr.select((index & (1 << b)) != 0, mi.UInt32(v), mi.UInt32(0))
+        out.append(mi.Float(x >> 8) * (1.0 / (1 << 24)))
+    return out

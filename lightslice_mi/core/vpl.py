@@ -20,7 +20,10 @@ The scene's emitters become n VPLs (Keller 1997 instant radiosity, as in the pap
 * **Indirect VPLs** come from particle tracing (``scene.sample_emitter_ray``), with Russian roulette,
   depositing a VPL at every non-delta surface hit b = 1 .. max_depth - 2 (path length b + 2 for
   a gather point seen directly), carrying the particle's throughput and evaluated with the surface's
-  BSDF in importance mode, so VPLs on rough conductors and plastics reflect correctly.
+  BSDF in importance mode, so VPLs on rough conductors and plastics reflect correctly. The paths'
+  first eight dimensions (emission position and direction, emitter choice, first bounce) are a
+  randomised Sobol' set (:func:`~lightslice_mi.core.rng.sobol`): jointly stratified over the paths,
+  uniform per path.
 
 Budget split: ``num_vpls`` is the total. With ``max_depth <= 2`` (direct lighting only) every VPL is
 direct. Otherwise half of the budget is direct and half indirect. Particle paths are traced in batches
@@ -45,7 +48,7 @@ import numpy as np
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import lambertian_probe
 from lightslice_mi.core.region import CameraRegion
-from lightslice_mi.core.rng import PARTICLE_BATCHES, Stream, pcg32
+from lightslice_mi.core.rng import PARTICLE_BATCHES, Stream, pcg32, sobol
 
 
 class VPLKind:
@@ -391,11 +394,13 @@ def _trace_particles(scene: mi.Scene, table: EmitterTable, paths: int, max_depth
     from infinite emitters start on the disks of ``aim`` when it is given (:func:`sample_infinite_rays`).
     """
     rng = pcg32(seed, paths, stream)
+    # position, direction, emitter choice, first bounce (lobe, direction): jointly stratified
+    u = sobol(seed, stream, paths, 8)
+    u_a, u_b, u_sel, u_lobe, u_bsdf = (mi.Point2f(u[0], u[1]), mi.Point2f(u[2], u[3]), u[4], u[5],
+                                       mi.Point2f(u[6], u[7]))
     dist = mi.DiscreteDistribution(mi.Float(table.power.astype(np.float32)))
-    e_idx, u_rest, pmf = dist.sample_reuse_pmf(rng.next_float32())
+    e_idx, u_rest, pmf = dist.sample_reuse_pmf(u_sel)
     emitter = dr.gather(mi.EmitterPtr, table.emitters, e_idx)
-    u_a = mi.Point2f(rng.next_float32(), rng.next_float32())
-    u_b = mi.Point2f(rng.next_float32(), rng.next_float32())
     if aim is not None and (table.kinds == VPLKind.DIRECTIONAL).any():
         infinite = dr.gather(mi.UInt32, mi.UInt32(table.kinds), e_idx) == VPLKind.DIRECTIONAL
         ray, beta = emitter.sample_ray(0.0, u_rest, u_a, u_b, ~infinite)
@@ -426,8 +431,11 @@ def _trace_particles(scene: mi.Scene, table: EmitterTable, paths: int, max_depth
             })
         if bounce + 1 > max_depth - 2:
             break
-        bs, w = bsdf.sample(ctx, si, rng.next_float32(), mi.Point2f(rng.next_float32(), rng.next_float32()),
-                            active)
+        if bounce == 1:
+            bs, w = bsdf.sample(ctx, si, u_lobe, u_bsdf, active)
+        else:
+            u1 = rng.next_float32()
+            bs, w = bsdf.sample(ctx, si, u1, mi.Point2f(rng.next_float32(), rng.next_float32()), active)
         beta = beta * w
         active &= dr.max(beta) > 0
         if bounce >= rr_depth:
