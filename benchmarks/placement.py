@@ -1,6 +1,6 @@
 """Is the VPL estimator right, and stable between seeds? ``vpl`` against a converged ``path`` (issue 11).
 
-    python -m benchmarks.placement [--quick] [--resolution 48x27] [--scenes NAME ...]
+    python -m benchmarks.placement [--quick] [--defaults-only] [--seeds 5] [--scenes NAME ...]
 
 Per scene, at max_depth 8: Mitsuba's ``path`` at ``--path-spp`` samples per pixel (its own noise: the
 standard error of the image mean from four independent quarters), then the brute-force ``vpl`` image at
@@ -28,6 +28,7 @@ import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import RESULTS, ROOT, md_table, shared_scenes, write_results  # noqa: E402
+from benchmarks.selection import cv_interval  # noqa: E402
 from lightslice_mi.core.vpl import MIN_AIM_RATIO  # noqa: E402
 from lightslice_mi.progress import set_quiet  # noqa: E402
 
@@ -114,6 +115,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scenes", nargs="*", default=None)
     ap.add_argument("--quick", action="store_true", help="two scenes, 3 seeds, 20k VPLs only")
     ap.add_argument("--no-100k", action="store_true", help="leave out the 100k-VPL rows")
+    ap.add_argument("--defaults-only", action="store_true",
+                    help="only the default settings (no rows with every VPL kept or without aiming)")
     ap.add_argument("--out", default=None, help="result name (default placement or placement_quick)")
     args = ap.parse_args(argv)
     set_quiet(True)
@@ -122,7 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     names = args.scenes or (["window_room/sunsky", "dark_hall"] if args.quick else list(table))
     seeds = 3 if args.quick else args.seeds
     # (VPLs, aim_share, vpl_candidates): the defaults, then plain instant radiosity, then no aiming.
-    settings = [(20_000, 0.9, 4), (20_000, 0.9, 1), (20_000, 0.0, 4)] + \
+    settings = [(20_000, 0.9, 4)] + ([] if args.defaults_only else [(20_000, 0.9, 1), (20_000, 0.0, 4)]) + \
         ([] if args.quick or args.no_100k else [(100_000, 0.9, 4)])
     out = args.out or ("placement_quick" if args.quick else "placement")
     rows, data = [], {"resolution": [w, h], "spp": args.spp, "path_spp": args.path_spp, "seeds": seeds,
@@ -150,9 +153,11 @@ def main(argv: list[str] | None = None) -> None:
                        cv_vpl=float(vm.std(ddof=1) / vm.mean()) if vm.mean() > 0 else float("nan"),
                        cv_estimate=float(est.std(ddof=1) / est.mean()) if est.mean() > 0 else float("nan"))
             entry["runs"][f"{num_vpls}/{share}/{cands}"] = run
+            lo, hi = cv_interval(list(vm))[1:]
+            run.update(cv_vpl_interval=[lo, hi])
             rows.append({"scene": name, "vpls": num_vpls, "aim_share": share, "candidates": cands,
                          "ratio": run["ratio_mean"], "cv": 100 * run["cv"],
-                         "cv_vpl": 100 * run["cv_vpl"],
+                         "cv_vpl": 100 * run["cv_vpl"], "cv_vpl_90": f"{100 * lo:.2f}-{100 * hi:.2f}",
                          "path_noise": 100 * ref_se / ref, "useful": 100 * run["useful_share"],
                          "seconds": run["seconds"]})
             print(f"{name:22s} {num_vpls:>7d} aim {share:.1f} cand {cands}: "
@@ -171,7 +176,8 @@ def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: 
           "cv = coefficient of variation of the image mean over seeds (pixels and VPLs vary; the "
           "100k rows render only the VPL seeds, and their ratio comes from those); "
           "cv VPL seeds = the same with the render seed fixed and `vpl_seed` varied (the same "
-          "gather points, only the VPLs vary); candidates = `vpl_candidates` (1: every generated VPL kept, "
+          "gather points, only the VPLs vary; 90 % interval: chi-square, Wilson-Hilferty); "
+          "candidates = `vpl_candidates` (1: every generated VPL kept, "
           "4: importance-driven selection); "
           "path noise = standard error of the "
           "path mean (four quarters); useful = share of VPLs reaching at least one of 128 sampled gather "
@@ -179,7 +185,7 @@ def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: 
     md += md_table(rows, [("scene", "scene"), ("vpls", "VPLs"), ("aim_share", "aim_share"),
                           ("candidates", "candidates"),
                           ("ratio", "vpl / path"), ("cv", "cv over seeds (%)"),
-                          ("cv_vpl", "cv over VPL seeds (%)"),
+                          ("cv_vpl", "cv over VPL seeds (%)"), ("cv_vpl_90", "its 90 % interval"),
                           ("path_noise", "path noise (%)"), ("useful", "useful VPLs (%)"),
                           ("seconds", "s per render")])
     write_results(out, data, md)
