@@ -106,6 +106,10 @@ def _result(future, what: str):
         raise LightsliceError(f"{what} failed: {type(exc).__name__}: {_one_line(exc)}") from None
 
 
+#: Times a cancelled slice task is sent again, per task on average, before the render fails.
+MAX_RESUBMITS = 2
+
+
 @dataclass
 class Traffic:
     """What a distributed render moved and where its time went (per task, summed over tasks)."""
@@ -159,7 +163,7 @@ class SliceRunner:
         tr.scatter_seconds = time.perf_counter() - t1
         tr.bytes_to_workers += sum(a.nbytes for a in shared) * max(1, tr.workers)
         empty = np.zeros(0, np.float32)
-        futures, gps = [], []
+        futures, gps, lights = [], [], []
         with warnings.catch_warnings():
             # a task's rows of R travel inside it, so that a lost worker's task can run again elsewhere
             warnings.filterwarnings("ignore", message=".*[Ll]arge.*")
@@ -170,6 +174,7 @@ class SliceRunner:
                 futures.append(self.client.submit(worker.run_slices, self.spec, digest, light, assign_f,
                                                   norms_f, k, pure=False))
                 gps.append(task.gather_points)
+                lights.append(light)
         tr.tasks = len(tasks)
         del tasks
         dist = _distributed()
@@ -179,8 +184,21 @@ class SliceRunner:
                 tr.prepare_seconds.append(_result(f, "rebuilding the frame on a worker")["seconds"])
             estimate = dr.zeros(mi.Spectrum, A.gp.m)
             infos: list[dict] = [None] * len(futures)
-            done = 0
-            for fut in dist.as_completed(futures):
+            task_of = {f.key: k for k, f in enumerate(futures)}
+            done, resubmitted = 0, 0
+            pending = dist.as_completed(futures)
+            for fut in pending:
+                if fut.status == "cancelled" and resubmitted < MAX_RESUBMITS * len(futures):
+                    # the scheduler dropped the task with a lost worker (e.g. its copy of the shared
+                    # arrays): send the shared arrays again and the task under a new key
+                    k = task_of[fut.key]
+                    assign_f, norms_f = self.client.scatter(shared, broadcast=True, hash=False)
+                    futures[k] = self.client.submit(worker.run_slices, self.spec, digest, lights[k],
+                                                    assign_f, norms_f, k, pure=False)
+                    task_of[futures[k].key] = k
+                    pending.add(futures[k])
+                    resubmitted += 1
+                    continue
                 values, info = _result(fut, "a slice task")
                 k = info["task"]
                 dr.scatter(estimate, mi.Spectrum(values), mi.UInt32(gps[k]))
