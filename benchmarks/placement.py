@@ -38,6 +38,7 @@ def scenes() -> dict[str, str]:
     return {
         "window_room/sunsky": str(ROOT / "scenes/window_room/sunsky.xml"),
         "window_room/envmap": str(ROOT / "scenes/window_room/envmap.xml"),
+        "window_room/envmap_glazed": str(ROOT / "scenes/window_room/envmap_glazed.xml"),
         "dark_hall": str(ROOT / "scenes/dark_hall/scene.xml"),
         "default": str(ROOT / "scenes/default.xml"),
         "cbox": str(shared / "cbox/cbox.xml"),

@@ -5,6 +5,15 @@
 with beta_i the camera-path weight of gather point i, f_i its BSDF (Mitsuba's ``eval`` includes the
 cosine), G the clamped geometry term 1 / max(d^2, d_min^2) (1 for directional VPLs), E_j the VPL's
 emission towards the gather point (:class:`~lightslice_mi.core.vpl.VPLKind`) and V a shadow ray.
+V is 0 or 1, except across smooth glass (:func:`passes_light`): a shadow ray goes straight through a
+surface whose BSDF has only delta transmission (``dielectric``, ``thindielectric``, ``null``) and V takes
+the product of their transmittances, up to ``MAX_GLASS_CROSSINGS`` of them: the BSDF's own (Fresnel
+and ``specular_transmittance``) for a thin sheet; for each face of a solid pane of ``dielectric``
+(1 - F) / sqrt(1 - F^2), so that its two faces give a slab's (1 - F) / (1 + F), internal
+reflections included. That neglects only the small lateral shift through a flat pane (a window):
+light reaches a room through its glazing, where a plain shadow ray would stop at the pane. Curved
+glass transmits along the straight line, not along the refracted one.
+
 d_min = ``clamp`` x the diagonal of the box the gather points fill (:mod:`lightslice_mi.core.region`), so the
 clamp means the same length inside a room whether or not a large site or sky dome surrounds it: clamping
 bounds the 1/d^2 spike next to VPLs at the price of some lost energy in corners.
@@ -41,6 +50,8 @@ MIN_TILE_ROWS = 256
 #: a row and a run of its slots): enough blocks for every thread.
 ROWS_PER_LAUNCH = 1 << 18
 MIN_LANES = 1 << 17
+#: Most glass surfaces a shadow ray crosses (a double-glazed window is four interfaces).
+MAX_GLASS_CROSSINGS = 8
 
 PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
 #: (row, slot) -> (weighted value, mask): a stage's own evaluation of its slots (see ``accumulate``).
@@ -82,6 +93,34 @@ def coherent_order(spp: int, group: np.ndarray | None = None, keep: np.ndarray |
     if keep is not None:
         idx, key = idx[keep], key[keep]
     return mi.UInt32(idx[np.argsort(key, kind="stable")].astype(np.uint32))
+
+
+#: (scene, its opaque shapes' scene, its glass's scene) of the last scene split (:func:`_split_scene`)
+_SPLIT: list[tuple] = []
+
+
+def _split_scene(scene: mi.Scene, glass: list[bool]) -> tuple[mi.Scene, mi.Scene]:
+    """Two scenes of ``scene``'s shapes, the opaque ones and the glass, for shadow-ray queries only
+    (built once per scene: a render makes several matrices of one scene)."""
+    if _SPLIT and _SPLIT[0][0] is scene:
+        return _SPLIT[0][1], _SPLIT[0][2]
+
+    def sub(keep: bool) -> mi.Scene:
+        shapes = [s for s, g in zip(scene.shapes(), glass, strict=True) if g == keep]
+        return mi.load_dict({"type": "scene", **{f"shape_{k}": s for k, s in enumerate(shapes)}})
+
+    _SPLIT[:] = [(scene, sub(False), sub(True))]
+    return _SPLIT[0][1], _SPLIT[0][2]
+
+
+def passes_light(bsdf: mi.BSDF | None) -> bool:
+    """A shadow ray goes through this BSDF's surface: it has delta transmission (or is ``null``) and no
+    diffuse or glossy component (smooth glass, not rough glass or a textured leaf)."""
+    if bsdf is None:
+        return False
+    flags = int(bsdf.flags())
+    delta_t = int(mi.BSDFFlags.DeltaTransmission | mi.BSDFFlags.Null)
+    return bool(flags & delta_t) and not flags & int(mi.BSDFFlags.Smooth)
 
 
 class Row(NamedTuple):
@@ -153,6 +192,11 @@ class TransportMatrix:
         self._gp_ns = _side_normal(gp.si)
         self._vp_ns = _side_normal(vpls.si)
         dr.eval(self._gp_ns, self._vp_ns)
+        glass = [passes_light(shape.bsdf()) for shape in scene.shapes()]
+        #: some shape of the scene lets shadow rays through (:func:`passes_light`)
+        self.glass = any(glass)
+        if self.glass:
+            self._opaque_scene, self._glass_scene = _split_scene(scene, glass)
         self.progress: Callable[[str, float], None] | None = None
 
     @property
@@ -226,18 +270,64 @@ class TransportMatrix:
         active &= dr.any(value > 0.0)
         ray = ShadowRay(p, w, is_dir, active)
         if visibility:
-            active &= self.visible(row, ray)
+            v = self.visibility(row, ray)
+            value = value * v
+            active &= dr.any(v > 0.0)
         return dr.select(active, value, 0.0), ray
 
-    def visible(self, row: Row, ray: ShadowRay) -> mi.Bool:
-        """V(i, j) of a shadow ray of :meth:`element_at` (False where the ray is inactive)."""
-        return ray.active & self._unoccluded(row.it, ray.p, ray.w, ray.is_dir, ray.active)
+    def visibility(self, row: Row, ray: ShadowRay) -> mi.Spectrum:
+        """V(i, j) of a shadow ray of :meth:`element_at` (0 where the ray is inactive)."""
+        if not self.glass:
+            return mi.Spectrum(dr.select(self._unoccluded(row.it, ray.p, ray.w, ray.is_dir, ray.active),
+                                         1.0, 0.0))
+        return self._transmittance(row.it, ray.p, ray.w, ray.is_dir, ray.active)
 
     def _unoccluded(self, it: mi.SurfaceInteraction3f, p: mi.Point3f, w: mi.Vector3f, is_dir: mi.Bool,
                     active: mi.Bool) -> mi.Bool:
-        """V(i, j): the shadow ray from ``it`` to the VPL at ``p`` (along ``w`` if directional)."""
+        """V(i, j) as a plain shadow ray from ``it`` to the VPL at ``p`` (along ``w`` if directional)."""
         ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
-        return ~self.scene.ray_test(ray, active)
+        return mi.Bool(active) & ~self.scene.ray_test(ray, active)
+
+    def _transmittance(self, it: mi.SurfaceInteraction3f, p: mi.Point3f, w: mi.Vector3f,
+                       is_dir: mi.Bool, active: mi.Bool) -> mi.Spectrum:
+        """V(i, j) through glass (module docstring): 0 if an opaque surface is in the way, else the
+        product of the transmittances of the glass surfaces the shadow ray crosses.
+
+        The opaque test is an any-hit query against the scene without its glass, the crossings
+        closest-hit queries against the glass alone: both cost about what a plain shadow ray does.
+        """
+        glass = self._glass_scene
+        ctx = mi.BSDFContext(mi.TransportMode.Importance,
+                             mi.BSDFFlags.DeltaTransmission | mi.BSDFFlags.Null)
+        ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
+        active = mi.Bool(active) & ~self._opaque_scene.ray_test(ray, active)
+        v = dr.select(active, mi.Spectrum(1.0), mi.Spectrum(0.0))
+
+        def cond(ray, v, crossings, active):
+            return active
+
+        def body(ray, v, crossings, active):
+            pi = glass.ray_intersect_preliminary(ray, False, active)
+            hit = active & pi.is_valid()
+            through = hit & (crossings < MAX_GLASS_CROSSINGS)
+            si = pi.compute_surface_interaction(ray, mi.RayFlags.All, through)
+            # The ray leaves a pane at the angle it entered (not the refracted one, which would give
+            # total internal reflection); F(theta_t, 1 / eta) = F(theta_i, eta): evaluate from outside.
+            si.wi = dr.select(si.wi.z < 0.0, -si.wi, si.wi)
+            bs, weight = si.bsdf().sample(ctx, si, 0.5, mi.Point2f(0.5), through)
+            through &= bs.pdf > 0.0
+            # Interreflections between a pane's two faces: a pair of interfaces transmits
+            # (1 - F)^2 / (1 - F^2) = (1 - F) / (1 + F), not (1 - F)^2. A thin sheet's BSDF (eta 1)
+            # already includes them.
+            f_r = mi.fresnel(si.wi.z, bs.eta)[0]
+            weight = dr.select(bs.eta != 1.0, weight * dr.rsqrt(dr.maximum(1.0 - f_r * f_r, 1e-6)), weight)
+            v = dr.select(through, v * weight, dr.select(hit, 0.0, v))
+            ray = dr.select(through, dr.select(is_dir, si.spawn_ray(w), si.spawn_ray_to(p)), ray)
+            return ray, v, crossings + 1, through
+
+        _, v, _, _ = dr.while_loop((ray, v, mi.UInt32(0), active), cond, body,
+                                   labels=("ray", "v", "crossings", "active"), label="glass_shadow_ray")
+        return v
 
     def shadow_ray_only(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True) -> mi.Spectrum:
         """V(i, j) alone, as 1 or 0, with only the gathers the ray needs: the raw ray cost of the pairs
@@ -248,8 +338,7 @@ class TransportMatrix:
         p = dr.gather(mi.Point3f, self.vpls.p, j, active)
         w = dr.gather(mi.Vector3f, self.vpls.n, j, active)
         is_dir = dr.gather(mi.UInt32, self.vpls.kind, j, active) == VPLKind.DIRECTIONAL
-        visible = mi.Bool(active) & self._unoccluded(it, p, w, is_dir, active)
-        return mi.Spectrum(dr.select(visible, 1.0, 0.0))
+        return mi.Spectrum(dr.select(self._unoccluded(it, p, w, is_dir, active), 1.0, 0.0))
 
     def _gather_bsdf(self, row: Row, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
         """f_i(w_o, w) |cos| at the row's gather points: closed form where Lambertian, else the BSDF call."""

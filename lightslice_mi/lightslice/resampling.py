@@ -127,8 +127,8 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
             # a pair summed elsewhere (a VPL's lobe cone): the estimate is of A without it, still
             # unbiased (the candidates' weights only need to cover it)
             ray = ray._replace(active=ray.active & ~exclude(i, y, ray.active))
-        visible = A.visible(row, ray)
-        return dr.select(visible, value * (1.0 / K), 0.0), ray.active
+        v = A.visibility(row, ray)
+        return dr.select(dr.any(v > 0.0), value * (1.0 / K) * v, 0.0), ray.active
 
     return evaluate
 

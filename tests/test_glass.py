@@ -1,0 +1,72 @@
+"""Shadow rays through smooth glass (the kernel's V, :mod:`lightslice_mi.core.kernel`)."""
+
+from __future__ import annotations
+
+import mitsuba as mi
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from lightslice_mi.core.kernel import passes_light
+
+T = mi.ScalarTransform4f
+
+
+@pytest.mark.parametrize("bsdf, through", [
+    ({"type": "dielectric"}, True), ({"type": "thindielectric"}, True), ({"type": "null"}, True),
+    ({"type": "roughdielectric"}, False), ({"type": "diffuse"}, False), ({"type": "conductor"}, False),
+    ({"type": "mask", "opacity": 0.5, "bsdf": {"type": "diffuse"}}, False)])
+def test_which_surfaces_pass_light(bsdf, through):
+    assert passes_light(mi.load_dict(bsdf)) is through
+
+
+def _pane_scene(pane: dict) -> mi.Scene:
+    """A dark floor under a large area light, a glass pane between them covering the light, the camera
+    under the pane."""
+    return mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 90,
+                   "to_world": T().look_at(origin=[0, 1.2, 0.01], target=[0, 0, 0], up=[0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}},
+        "floor": {"type": "rectangle", "to_world": T().rotate([1, 0, 0], -90).scale(3),
+                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.02}}},
+        "light": {"type": "rectangle", "to_world": T().translate([0, 2, 0]).rotate([1, 0, 0], 90).scale(1.5),
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 10.0}}},
+        "pane": pane,
+    })
+
+
+SLAB = {"type": "cube", "to_world": T().translate([0, 1.5, 0]).scale([3.5, 0.01, 3.5]),
+        "bsdf": {"type": "dielectric"}}
+SHEET = {"type": "rectangle", "to_world": T().translate([0, 1.5, 0]).rotate([1, 0, 0], 90).scale(3.5),
+         "bsdf": {"type": "thindielectric"}}
+OPAQUE = {**SHEET, "bsdf": {"type": "diffuse"}}
+
+
+@pytest.mark.parametrize("pane", [SLAB, SHEET], ids=["dielectric slab", "thin sheet"])
+def test_light_through_a_pane_matches_path(pane):
+    """Only light through the pane reaches the floor; ``path`` finds it by BSDF sampling (its noise at
+    4096 spp is about 0.1 %)."""
+    scene = _pane_scene(pane)
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": 8}),
+                               spp=4096)).mean()
+    img = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "vpl", "num_vpls": 4000,
+                                                               "max_depth": 8}), spp=4))
+    assert np.isfinite(img).all()
+    assert img.mean() / ref == pytest.approx(1.0, abs=0.02)
+
+
+def test_an_opaque_pane_blocks_the_light():
+    img = np.asarray(mi.render(_pane_scene(OPAQUE), integrator=mi.load_dict({"type": "vpl", "num_vpls": 4000,
+                                                                             "max_depth": 2}), spp=4))
+    assert img.max() == 0.0
+
+
+def test_glazed_window_room_matches_path():
+    """The window room with glass in its windows, lit by an env map: ``vpl`` within 5 % of ``path``
+    (without light through the panes the room's direct sky light is lost, about 15 % of its mean)."""
+    scene = mi.load_file(str(ROOT / "scenes" / "window_room" / "envmap_glazed.xml"), resx=48, resy=27,
+                         spp=4, max_depth=8)
+    ref = np.mean([np.asarray(mi.render(scene, spp=1024, seed=10 + k)).mean() for k in range(2)])
+    img = np.asarray(mi.load_dict({"type": "vpl", "num_vpls": 20000, "max_depth": 8}).render(scene, spp=4))
+    assert img.mean() / ref == pytest.approx(1.0, abs=0.05)
