@@ -11,6 +11,7 @@ from conftest import load, render
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.io import metrics
 from lightslice_mi.lightslice.lobes import (
+    _decode,
     cone_candidates,
     cone_sums,
     in_cone,
@@ -132,3 +133,18 @@ def test_near_full_budget_glossy_is_close_to_reference():
     err, err_paper = metrics.avg_relative_error(img, ref), metrics.avg_relative_error(paper, ref)
     assert err < 0.025 and err < err_paper, (err, err_paper)
     assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.01
+
+
+def test_cone_lane_decode_matches_a_search():
+    """Lanes of the cone pairs map to their gather point: empty gather points, chunks cut anywhere."""
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        counts = rng.integers(0, 5, int(rng.integers(1, 50)))
+        counts[0] += 1
+        off = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        total = int(off[-1])
+        chunk = int(rng.integers(1, total + 1))
+        for l0 in range(0, total, chunk):
+            width = min(chunk, total - l0)
+            expected = np.searchsorted(off[1:], np.arange(l0, l0 + width), side="right")
+            assert (np.asarray(_decode(off, l0, width)) == expected).all()

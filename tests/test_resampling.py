@@ -38,12 +38,13 @@ class CraftedMatrix:
         act = row.active & active
         value = mi.Spectrum(*(dr.gather(mi.Float, f, idx, act) for f in self.f))
         act &= dr.any(value > 0)
-        # the pair's flat index rides in the ray's target, where visible() reads it back
+        # the pair's flat index rides in the ray's target, where visibility() reads it back
         ray = ShadowRay(mi.Point3f(mi.Float(idx), 0, 0), mi.Vector3f(0), mi.Bool(False), act)
         return dr.select(act, value, 0.0), ray
 
-    def visible(self, row, ray):
-        return ray.active & dr.gather(mi.Bool, self.v, mi.UInt32(ray.p.x), ray.active)
+    def visibility(self, row, ray):
+        v = ray.active & dr.gather(mi.Bool, self.v, mi.UInt32(ray.p.x), ray.active)
+        return mi.Spectrum(dr.select(v, 1.0, 0.0))
 
 
 def _crafted(seed: int = 0):

@@ -345,11 +345,10 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
         off_d = mi.UInt32(local.astype(np.uint32))
         gid_d = mi.UInt32(gids[g0:g1].astype(np.uint32))
         cstart_d = mi.UInt32(start[gslice[g0:g1]].astype(np.uint32))
-        last = g1 - g0 - 1
         for l0 in range(0, total, CHUNK):
-            lane = dr.arange(mi.UInt32, min(CHUNK, total - l0)) + dr.opaque(mi.UInt32, l0)
-            g = mi.UInt32(dr.binary_search(
-                0, last, lambda k, lane=lane, off_d=off_d: dr.gather(mi.UInt32, off_d, k + 1) <= lane))
+            width = min(CHUNK, total - l0)
+            lane = dr.arange(mi.UInt32, width) + dr.opaque(mi.UInt32, l0)
+            g = _decode(local, l0, width)
             c = lane - dr.gather(mi.UInt32, off_d, g)
             j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
             i = dr.gather(mi.UInt32, gid_d, g)
@@ -362,6 +361,18 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
             g = g + dr.opaque(mi.UInt32, g0)
             dr.eval(g, i, j)
             yield g, i, j
+
+
+def _decode(off: np.ndarray, l0: int, width: int) -> mi.UInt32:
+    """The gather point g (off[g] <= lane < off[g + 1]) of lanes l0 .. l0 + width - 1: a prefix sum of
+    the offsets that fall inside the chunk (a binary search per lane cost eight times as much)."""
+    first = int(np.searchsorted(off, l0, side="right")) - 1
+    end = int(np.searchsorted(off, l0 + width, side="left"))
+    marks = dr.zeros(mi.UInt32, width)
+    if end > first + 1:
+        dr.scatter_reduce(dr.ReduceOp.Add, marks, mi.UInt32(1),
+                          mi.UInt32((off[first + 1:end] - l0).astype(np.uint32)))
+    return dr.cumsum(marks) + dr.opaque(mi.UInt32, first)
 
 
 def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
