@@ -25,6 +25,7 @@ from lightslice_mi.progress import set_quiet  # noqa: E402
 SCENES = {
     "window_room/sunsky": ROOT / "scenes/window_room/sunsky.xml",
     "window_room/envmap": ROOT / "scenes/window_room/envmap.xml",
+    "window_room/envmap_glazed": ROOT / "scenes/window_room/envmap_glazed.xml",
     "dark_hall": ROOT / "scenes/dark_hall/scene.xml",
 }
 INTEGRATORS = ["lightslice", "mrcs", "lightcuts"]
@@ -36,6 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--vpls", type=int, default=100_000)
     ap.add_argument("--scenes", nargs="*", default=list(SCENES))
+    ap.add_argument("--out", default=None, help="result name (default interiors_<resolution>[_<spp>spp])")
     args = ap.parse_args(argv)
     set_quiet(True)
     w, h = (int(v) for v in args.resolution.split("x"))
@@ -65,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
           "error = average relative error against the `vpl` image of the same gather points and VPLs.\n\n")
     md += md_table(rows, [("scene", "scene"), ("integrator", "integrator"), ("error", "avg rel. error (%)"),
                           ("ratio", "mean / vpl mean"), ("seconds", "time (s)"), ("vpl_seconds", "vpl (s)")])
-    write_results(f"interiors_{w}x{h}" + ("" if args.spp == 4 else f"_{args.spp}spp"), data, md)
+    write_results(args.out or f"interiors_{w}x{h}" + ("" if args.spp == 4 else f"_{args.spp}spp"), data, md)
 
 
 if __name__ == "__main__":
