@@ -70,3 +70,33 @@ def test_glazed_window_room_matches_path():
     ref = np.mean([np.asarray(mi.render(scene, spp=1024, seed=10 + k)).mean() for k in range(2)])
     img = np.asarray(mi.load_dict({"type": "vpl", "num_vpls": 20000, "max_depth": 8}).render(scene, spp=4))
     assert img.mean() / ref == pytest.approx(1.0, abs=0.05)
+
+
+def _pane_and_box(instanced: bool) -> mi.Scene:
+    box = {"type": "cube", "bsdf": {"type": "diffuse"}}
+    place = T().translate([0.5, 0.3, 0.3]).scale(0.2)
+    shapes = ({"group": {"type": "shapegroup", "box": box},
+               "inst": {"type": "instance", "shapegroup": {"type": "ref", "id": "group"}, "to_world": place}}
+              if instanced else {"box": {**box, "to_world": place}})
+    return mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "to_world": T().look_at(origin=[0, 1, 4], target=[0, 0.5, 0],
+                                                                  up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 16}},
+        "floor": {"type": "rectangle", "to_world": T().rotate([1, 0, 0], -90).scale(5),
+                  "bsdf": {"type": "diffuse"}},
+        "pane": {"type": "cube", "to_world": T().translate([0, 1.5, 0.6]).scale([1, 0.01, 1]),
+                 "bsdf": {"type": "dielectric"}},
+        "light": {"type": "point", "position": [0, 3, 1], "intensity": {"type": "rgb", "value": 10.0}},
+        **shapes,
+    })
+
+
+def test_glass_in_a_scene_with_instances():
+    """Mitsuba cannot put an instance into the opaque sub-scene: the whole scene is queried instead,
+    with the same image as the same scene without instancing."""
+    integ = {"type": "vpl", "num_vpls": 2000, "max_depth": 2}
+    flat = np.asarray(mi.render(_pane_and_box(False), integrator=mi.load_dict(integ), spp=2))
+    inst = np.asarray(mi.render(_pane_and_box(True), integrator=mi.load_dict(integ), spp=2))
+    assert flat.mean() > 0
+    assert np.abs(flat - inst).max() <= 1e-4 * flat.max()

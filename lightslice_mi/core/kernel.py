@@ -99,9 +99,10 @@ def coherent_order(spp: int, group: np.ndarray | None = None, keep: np.ndarray |
 _SPLIT: list[tuple] = []
 
 
-def _split_scene(scene: mi.Scene, glass: list[bool]) -> tuple[mi.Scene, mi.Scene]:
+def _split_scene(scene: mi.Scene, glass: list[bool]) -> tuple[mi.Scene | None, mi.Scene | None]:
     """Two scenes of ``scene``'s shapes, the opaque ones and the glass, for shadow-ray queries only
-    (built once per scene: a render makes several matrices of one scene)."""
+    (built once per scene: a render makes several matrices of one scene); (None, None) where Mitsuba
+    cannot put a shape into another scene (instances of shape groups)."""
     if _SPLIT and _SPLIT[0][0] is scene:
         return _SPLIT[0][1], _SPLIT[0][2]
 
@@ -109,7 +110,10 @@ def _split_scene(scene: mi.Scene, glass: list[bool]) -> tuple[mi.Scene, mi.Scene
         shapes = [s for s, g in zip(scene.shapes(), glass, strict=True) if g == keep]
         return mi.load_dict({"type": "scene", **{f"shape_{k}": s for k, s in enumerate(shapes)}})
 
-    _SPLIT[:] = [(scene, sub(False), sub(True))]
+    try:
+        _SPLIT[:] = [(scene, sub(False), sub(True))]
+    except RuntimeError:
+        _SPLIT[:] = [(scene, None, None)]
     return _SPLIT[0][1], _SPLIT[0][2]
 
 
@@ -197,6 +201,7 @@ class TransportMatrix:
         self.glass = any(glass)
         if self.glass:
             self._opaque_scene, self._glass_scene = _split_scene(scene, glass)
+            self._glass_shapes = [mi.ShapePtr(sh) for sh, g in zip(scene.shapes(), glass, strict=True) if g]
         self.progress: Callable[[str, float], None] | None = None
 
     @property
@@ -295,21 +300,31 @@ class TransportMatrix:
 
         The opaque test is an any-hit query against the scene without its glass, the crossings
         closest-hit queries against the glass alone: both cost about what a plain shadow ray does.
+        Where the scene could not be split, closest hits against the whole scene find both.
         """
-        glass = self._glass_scene
+        split = self._glass_scene is not None
+        query = self._glass_scene if split else self.scene
+        glass_shapes = self._glass_shapes
         ctx = mi.BSDFContext(mi.TransportMode.Importance,
                              mi.BSDFFlags.DeltaTransmission | mi.BSDFFlags.Null)
         ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
-        active = mi.Bool(active) & ~self._opaque_scene.ray_test(ray, active)
+        active = mi.Bool(active)
+        if split:
+            active &= ~self._opaque_scene.ray_test(ray, active)
         v = dr.select(active, mi.Spectrum(1.0), mi.Spectrum(0.0))
 
         def cond(ray, v, crossings, active):
             return active
 
         def body(ray, v, crossings, active):
-            pi = glass.ray_intersect_preliminary(ray, False, active)
+            pi = query.ray_intersect_preliminary(ray, False, active)
             hit = active & pi.is_valid()
             through = hit & (crossings < MAX_GLASS_CROSSINGS)
+            if not split:
+                is_glass = mi.Bool(False)
+                for shape in glass_shapes:
+                    is_glass |= pi.shape == shape
+                through &= is_glass
             si = pi.compute_surface_interaction(ray, mi.RayFlags.All, through)
             # The ray leaves a pane at the angle it entered (not the refracted one, which would give
             # total internal reflection); F(theta_t, 1 / eta) = F(theta_i, eta): evaluate from outside.
