@@ -117,6 +117,11 @@ def _split_scene(scene: mi.Scene, glass: list[bool]) -> tuple[mi.Scene | None, m
     return _SPLIT[0][1], _SPLIT[0][2]
 
 
+def _shadow_ray(it: mi.Interaction3f, p: mi.Point3f, w: mi.Vector3f, is_dir: mi.Bool) -> mi.Ray3f:
+    """The shadow ray from ``it`` to ``p``, or along ``w`` where ``is_dir``."""
+    return dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
+
+
 def passes_light(bsdf: mi.BSDF | None) -> bool:
     """A shadow ray goes through this BSDF's surface: it has delta transmission (or is ``null``) and no
     diffuse or glossy component (smooth glass, not rough glass or a textured leaf)."""
@@ -196,12 +201,15 @@ class TransportMatrix:
         self._gp_ns = _side_normal(gp.si)
         self._vp_ns = _side_normal(vpls.si)
         dr.eval(self._gp_ns, self._vp_ns)
-        glass = [passes_light(shape.bsdf()) for shape in scene.shapes()]
+        shapes = scene.shapes()
+        glass = [passes_light(shape.bsdf()) for shape in shapes]
         #: some shape of the scene lets shadow rays through (:func:`passes_light`)
         self.glass = any(glass)
         if self.glass:
             self._opaque_scene, self._glass_scene = _split_scene(scene, glass)
-            self._glass_shapes = [mi.ShapePtr(sh) for sh, g in zip(scene.shapes(), glass, strict=True) if g]
+            # where the scene could not be split, the glass is recognised by its shape
+            self._glass_shapes = ([] if self._glass_scene is not None else
+                                  [mi.ShapePtr(sh) for sh, g in zip(shapes, glass, strict=True) if g])
         self.progress: Callable[[str, float], None] | None = None
 
     @property
@@ -290,8 +298,7 @@ class TransportMatrix:
     def _unoccluded(self, it: mi.SurfaceInteraction3f, p: mi.Point3f, w: mi.Vector3f, is_dir: mi.Bool,
                     active: mi.Bool) -> mi.Bool:
         """V(i, j) as a plain shadow ray from ``it`` to the VPL at ``p`` (along ``w`` if directional)."""
-        ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
-        return mi.Bool(active) & ~self.scene.ray_test(ray, active)
+        return mi.Bool(active) & ~self.scene.ray_test(_shadow_ray(it, p, w, is_dir), active)
 
     def _transmittance(self, it: mi.SurfaceInteraction3f, p: mi.Point3f, w: mi.Vector3f,
                        is_dir: mi.Bool, active: mi.Bool) -> mi.Spectrum:
@@ -307,7 +314,7 @@ class TransportMatrix:
         glass_shapes = self._glass_shapes
         ctx = mi.BSDFContext(mi.TransportMode.Importance,
                              mi.BSDFFlags.DeltaTransmission | mi.BSDFFlags.Null)
-        ray = dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
+        ray = _shadow_ray(it, p, w, is_dir)
         active = mi.Bool(active)
         if split:
             active &= ~self._opaque_scene.ray_test(ray, active)
@@ -337,7 +344,7 @@ class TransportMatrix:
             f_r = mi.fresnel(si.wi.z, bs.eta)[0]
             weight = dr.select(bs.eta != 1.0, weight * dr.rsqrt(dr.maximum(1.0 - f_r * f_r, 1e-6)), weight)
             v = dr.select(through, v * weight, dr.select(hit, 0.0, v))
-            ray = dr.select(through, dr.select(is_dir, si.spawn_ray(w), si.spawn_ray_to(p)), ray)
+            ray = dr.select(through, _shadow_ray(si, p, w, is_dir), ray)
             return ray, v, crossings + 1, through
 
         _, v, _, _ = dr.while_loop((ray, v, mi.UInt32(0), active), cond, body,

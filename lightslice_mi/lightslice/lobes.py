@@ -365,7 +365,7 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
 
 def _decode(off: np.ndarray, l0: int, width: int) -> mi.UInt32:
     """The gather point g (off[g] <= lane < off[g + 1]) of lanes l0 .. l0 + width - 1: a prefix sum of
-    the offsets that fall inside the chunk (a binary search per lane cost eight times as much)."""
+    the offsets that fall inside the chunk, cheaper than a binary search per lane."""
     first = int(np.searchsorted(off, l0, side="right")) - 1
     end = int(np.searchsorted(off, l0 + width, side="left"))
     marks = dr.zeros(mi.UInt32, width)
