@@ -41,6 +41,11 @@ SETTINGS = {
     "no cones, resample": {"lobes": False},
     "no cones, resample M=32": {"lobes": False, "glossy_candidates": 32},
     "no cones, shared": {"lobes": False, "glossy_samples": 1, "glossy_candidates": 1},
+    "exact cones": {"lobe_candidates": 0},
+    "cone subset 4096": {"lobe_candidates": 4096},
+    "cone subset 2048": {"lobe_candidates": 2048},
+    "cone subset 1024": {"lobe_candidates": 1024},
+    "cone subset 512": {"lobe_candidates": 512},
 }
 #: Settings run when --settings is not given.
 DEFAULT_SETTINGS = ("resample (default)", "average K=4", "shared (paper)")

@@ -1,7 +1,7 @@
 """LightSlice at the resolutions users render (issue 13): time per stage, peak memory, rays, error.
 
     python -m benchmarks.scale [--sizes everyday paper large] [--scenes sponza/sunsky.xml ...]
-                               [--reference-pixels 4096] [--crop-spp 4096]
+                               [--reference-pixels 4096] [--crop-spp 4096] [--name NAME]
 
 Sizes: everyday = 1280x720, 4 spp, 300k VPLs; paper = 1280x720, 9 spp, 500k VPLs; large = 1920x1080,
 4 spp, 1M VPLs (max_depth 8, seed 0, LightSlice at its defaults). Every render runs in a process of
@@ -220,6 +220,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--reference-pixels", type=int, default=4096)
     ap.add_argument("--crop-spp", type=int, default=CROP_SPP,
                     help="path spp of the ground-truth crops (0: none)")
+    ap.add_argument("--name", default="", help="result files results/<name>.* (default: scale or "
+                    "scale_<sizes>)")
     ap.add_argument("--series", action="store_true",
                     help=f"the two scaling series on {SERIES_SCENE} (no references), results/scale_series.*")
     args = ap.parse_args(argv)
@@ -227,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.series:
         return series()
     rows, rates = [], {}
-    name = "scale" if args.sizes == ["everyday"] else "scale_" + "_".join(args.sizes)
+    name = args.name or ("scale" if args.sizes == ["everyday"] else "scale_" + "_".join(args.sizes))
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         for size_name in args.sizes:

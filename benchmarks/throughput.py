@@ -2,6 +2,7 @@
 
     python -m benchmarks.throughput [--quick]
     python -m benchmarks.throughput --stages [--resolution 640x360] [--spp 4] [--vpls 300000]
+                                    [--every 1] [--orders coherent image] [--name throughput_stages]
 
 For each scene the same gather points and VPLs are used twice: once tracing only the shadow ray of
 every (gather point, VPL) pair (``ray_test``, the physical limit), once evaluating the full matrix
@@ -12,7 +13,8 @@ integrator's chunked kernel. The ratio is the share of raw ray throughput the in
 reconstruction's pairs (each gather point and its slice's representatives) through the element kernel
 and as bare shadow rays (``accumulate(..., raw=True)``), once in the coherent row order the integrator
 uses and once in image order; and slice sampling's full rows (``rows_tensor``) against bare rays on the
-same rows. Writes ``results/throughput_stages.md`` / ``.json``.
+same rows. ``--every N`` keeps the reconstruction's pairs of every N-th slice (HD frames: both rates
+on a sample of the slices). Writes ``results/<name>.md`` / ``.json``.
 """
 
 from __future__ import annotations
@@ -98,8 +100,10 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int) -> list[dict]:
-    """Element and raw shadow-ray rates of LightSlice's reconstruction and slice sampling (see above)."""
+def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int, every: int = 1,
+                orders: tuple[str, ...] = ("coherent", "image")) -> list[dict]:
+    """Element and raw shadow-ray rates of LightSlice's reconstruction and slice sampling (see above),
+    the reconstruction's on the gather points of every ``every``-th slice."""
     from lightslice_mi.lightslice.pipeline import reconstruction_pairs
 
     scene = load_scene(shared_scenes() / rel, resolution=res, spp=spp, params={"max_depth": 8})
@@ -112,10 +116,14 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int) -> list
     c_max = last.clusters.c_max
     base = {"scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": A.n}
     out = []
-    for name, rows in (("coherent (slice, sample) order", order), ("image order", None)):
+    if every > 1:  # the rows of every every-th slice, still in the coherent order
+        sid = np.asarray(last.slices.slice_id)[np.asarray(order)]
+        order = mi.UInt32(np.asarray(order)[sid % every == 0])
+    runs = {"coherent": ("coherent (slice, sample) order", order),
+            "image": ("image order", mi.UInt32(np.sort(np.asarray(order))))}
+    for name, rows in (runs[o] for o in orders):
         secs = {}
         few = min(1024, dr.width(order))
-        rows = dr.arange(mi.UInt32, A.m) if rows is None else rows
         head = dr.gather(mi.UInt32, rows, dr.arange(mi.UInt32, few))
 
         def run(raw: bool, rows: mi.UInt32) -> None:
@@ -154,20 +162,25 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--vpls", type=int, default=300_000)
     ap.add_argument("--scenes", nargs="*", default=["sponza/sunsky.xml", "veach-ajar/scene.xml"])
+    ap.add_argument("--every", type=int, default=1,
+                    help="--stages: the reconstruction's pairs of every N-th slice only")
+    ap.add_argument("--orders", nargs="+", default=["coherent", "image"], choices=["coherent", "image"])
+    ap.add_argument("--name", default="throughput_stages", help="--stages: results/<name>.md / .json")
     args = ap.parse_args(argv)
     if args.stages:
         from lightslice_mi.progress import set_quiet
 
         set_quiet(True)
         res = tuple(int(v) for v in args.resolution.split("x"))
-        rows = [r for rel in args.scenes for r in stage_rates(rel, res, args.spp, args.vpls)]
+        rows = [r for rel in args.scenes
+                for r in stage_rates(rel, res, args.spp, args.vpls, args.every, tuple(args.orders))]
         cols = [("scene", "scene"), ("resolution", "resolution"), ("spp", "spp"), ("vpls", "VPLs"),
                 ("stage", "stage"), ("order", "row order"), ("pairs", "pairs"),
                 ("element_M_s", "element kernel (M/s)"), ("raw_M_s", "bare shadow rays (M/s)"),
                 ("ratio", "element / raw rate")]
         table = md_table(rows, cols)
         print(table)
-        write_results("throughput_stages", {"rows": rows},
+        write_results(args.name, {"rows": rows, "every": args.every},
                       "# LightSlice's shadow-ray stages: element kernel vs bare rays on the same pairs\n\n"
                       + table)
         return

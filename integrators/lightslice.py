@@ -45,6 +45,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
              0.0, 1.0, high_open=True),
         Prop("lobes", bool, True, "Sum the VPLs inside near-specular lobes of gather points, and the\n"
              "gather points inside those of VPLs, exactly (see above); false = the paper's pipeline."),
+        Prop("lobe_candidates", int, 0, "Most candidate VPLs a gather point tests against a lobe cone;\n"
+             "a longer list is cut to every q-th candidate, q = length // lobe_candidates, from a\n"
+             "random first one, weighted q (see above); 0 = all, the exact sums.", 0, 1 << 30),
         Prop("glossy_samples", int, 1, "Shadow rays per cluster of glossy gather points without a lobe\n"
              "cone: independent choices, averaged (see above).", 1, 64),
         Prop("glossy_candidates", int, 8, "Candidates per choice among which a glossy gather point picks\n"
@@ -83,8 +86,12 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     narrow lobe, the VPLs inside a cone K_i about its mirror direction are summed exactly and
     LightSlice estimates the rest of the row (R's rows are masked by their gather point's cone, and a
     representative inside K_i contributes nothing). The same holds transposed for the gather points
-    inside the emission-lobe cone of a glossy VPL. Glossy gather points whose lobe is too wide for a
-    cone average ``glossy_samples`` independent representatives per cluster instead of one.
+    inside the emission-lobe cone of a glossy VPL. A gather point tests its cone against a list of
+    candidate VPLs; where that list is longer than ``lobe_candidates`` (if set), the cone's sum is
+    estimated from a stratified subset of it, every q-th candidate from a random first one, each pair
+    weighted q (unbiased; faster, noisier on glossy pixels). Glossy gather points whose
+    lobe is too wide for a cone choose, ``glossy_samples`` times per cluster, one VPL among
+    ``glossy_candidates`` drawn from the cluster, by their own unshadowed contribution (resampling).
     Lambertian scenes have none of these and render as without. The measurements behind each default
     are in ``docs/design.md``.
 
@@ -129,7 +136,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     @property
     def settings(self) -> Settings:
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
-                        self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates)
+                        self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
+                        self.lobe_candidates)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

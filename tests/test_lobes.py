@@ -13,6 +13,7 @@ from lightslice_mi.io import metrics
 from lightslice_mi.lightslice.lobes import (
     _decode,
     cone_candidates,
+    cone_strata,
     cone_sums,
     in_cone,
     in_vpl_cone,
@@ -52,6 +53,35 @@ def test_lobe_split_is_exact():
     idx = dr.arange(mi.UInt32, A.m * n)
     assert pairs == int(dr.count(in_cone(A, cones, idx // n, idx % n))[0]) > 0
     assert float(np.asarray(lobe).sum()) > 0.0
+
+
+def test_cone_subsets_are_unbiased():
+    # Cone sums over a stratified subset of each long candidate list (every q-th candidate from a
+    # random first one, weight q): their mean over seeds is the exact cone sum, within its standard
+    # error; a budget as long as every list is the exact sum itself.
+    A, sid, r = _matrix(load(STAIRCASE, 32, 18, 1), 3000)
+    cones = lobe_cones(A.gp)
+    start, cand = cone_candidates(A, cones, sid, r)
+
+    def sums(budget: int, seed: int) -> tuple[np.ndarray, int]:
+        out = dr.zeros(mi.Spectrum, A.m)
+        pairs = cone_sums(A, cones, sid, start, cand, out, budget=budget, seed=seed)
+        return np.asarray(out).sum(axis=0), pairs  # per gather point, over the channels
+
+    exact, all_pairs = sums(0, 0)
+    # (float atomics: the sums agree to rounding, not bit for bit)
+    np.testing.assert_allclose(sums(int(np.diff(start).max()), 3)[0], exact, rtol=1e-6, atol=1e-9)
+    budget = max(1, int(np.diff(start).max()) // 16)
+    gids = np.nonzero(np.asarray(cones.cos) < 1.5)[0]
+    stride, first = cone_strata(start[sid[gids] + 1] - start[sid[gids]], gids, budget, 0)
+    assert stride.max() >= 8 and np.all((first >= 0) & (first < stride))
+    draws = [sums(budget, seed) for seed in range(24)]
+    assert max(p for _, p in draws) < 0.5 * all_pairs  # fewer pairs evaluated
+    total = np.array([d[gids].sum() for d, _ in draws])  # the frame's cone sums, one per seed
+    se = total.std(ddof=1) / np.sqrt(len(total))
+    assert se > 0  # the subsets differ between seeds
+    assert abs(total.mean() - exact[gids].sum()) < 3 * se
+    np.testing.assert_allclose(sums(budget, 5)[0], sums(budget, 5)[0], rtol=1e-6, atol=1e-9)  # per seed
 
 
 def test_vpl_lobe_split_is_exact():

@@ -34,6 +34,7 @@ class Stream(IntEnum):
     REFERENCE_PIXELS = 0x7E5F  # tiles of the exact reference on a pixel subset
     REFERENCE_BOOTSTRAP = 0xB007  # its bootstrap resamples
     GLOSSY_RESAMPLING = 0x6105  # glossy gather points' choice among their candidates in a cluster
+    LOBE_SUBSET = 0x10BE  # first candidate of each lobe cone's stratified subset
 
 
 #: Particle batches per render (the streams PARTICLES .. PARTICLES + PARTICLE_BATCHES - 1).

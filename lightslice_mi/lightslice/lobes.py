@@ -51,6 +51,7 @@ import numpy as np
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.core.vpl import VPLKind
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
@@ -322,16 +323,22 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
 
 
 def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gslice: np.ndarray,
-               start: np.ndarray, cand: np.ndarray, pred=None
+               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None
                ) -> Iterator[tuple[mi.UInt32, mi.UInt32, mi.UInt32]]:
     """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
 
     Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
-    candidates of its slice in lanes of at most ``CHUNK``; hits are compressed.
+    candidates of its slice in lanes of at most ``CHUNK``; hits are compressed. With ``strata``
+    (``(stride, first)`` per gather point, :func:`cone_strata`) gather point g is tested only against
+    its candidates first[g], first[g] + stride[g], ...
     """
     if len(gids) == 0 or len(cand) == 0:
         return
     ncand = (start[gslice + 1] - start[gslice]).astype(np.int64)
+    if strata is not None:
+        stride, first = strata
+        ncand = np.where(ncand > first, (ncand - first + stride - 1) // stride, 0)
+        stride_d, first_d = mi.UInt32(stride.astype(np.uint32)), mi.UInt32(first.astype(np.uint32))
     off = np.concatenate([[0], np.cumsum(ncand)])
     # gather points in groups of fewer than GROUP_TESTS tests, so that lane indices fit 32 bits
     bounds = [0]
@@ -350,6 +357,9 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
             lane = dr.arange(mi.UInt32, width) + dr.opaque(mi.UInt32, l0)
             g = _decode(local, l0, width)
             c = lane - dr.gather(mi.UInt32, off_d, g)
+            if strata is not None:
+                gg = g + dr.opaque(mi.UInt32, g0)
+                c = dr.gather(mi.UInt32, first_d, gg) + c * dr.gather(mi.UInt32, stride_d, gg)
             j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
             i = dr.gather(mi.UInt32, gid_d, g)
             hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
@@ -375,8 +385,23 @@ def _decode(off: np.ndarray, l0: int, width: int) -> mi.UInt32:
     return dr.cumsum(marks) + dr.opaque(mi.UInt32, first)
 
 
+def cone_strata(ncand: np.ndarray, gids: np.ndarray, budget: int, seed: int,
+                salt: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Stratified subsets of the gather points ``gids``' candidate lists (``ncand`` long) for
+    :func:`cone_pairs`: a list longer than ``budget`` is cut to every q-th candidate, q = ncand //
+    budget, from a first one drawn uniformly in 0 .. q - 1 per gather point (stream ``LOBE_SUBSET``,
+    ``salt`` per kind of list), and its pairs weigh q. Each candidate is then kept with probability
+    exactly 1 / q, so the sums stay unbiased; the lists follow the VPLs' Morton order, so the kept
+    VPLs are spread over the cone. ``budget`` 0 keeps every candidate."""
+    stride = np.maximum(ncand // budget, 1) if budget > 0 else np.ones(len(gids), np.int64)
+    u = numpy_rng(seed, Stream.LOBE_SUBSET, salt).random(int(gids.max()) + 1 if len(gids) else 0)[gids]
+    first = np.minimum((u * stride).astype(np.int64), stride - 1)
+    return stride.astype(np.int64), first
+
+
 def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
-                      start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes") -> int:
+                      start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes",
+                      budget: int = 0, seed: int = 0) -> int:
     """:func:`cone_sums` over the groups of :func:`cone_groups`, with each group's candidates from
     :func:`group_candidates`, in batches of groups of at most ``GROUP_LIST_TESTS`` group tests, so
     the lists held at once stay bounded whatever the image size; returns the pair count."""
@@ -399,22 +424,35 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
         gids = np.sort(members[first[b0]:first[b1]])
         local = np.full(len(group_id), b1 - b0, np.int64)
         local[gids] = group_id[gids] - b0
-        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids)
+        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids, budget=budget, seed=seed)
         del g_start, g_cand
         b0 = b1
     return pairs
 
 
 def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start: np.ndarray,
-              cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes", pred=None, gids=None) -> int:
-    """Add sum_{j in K_i} A(i, j) to ``out[i]`` for every gather point with a cone; returns the pair count."""
+              cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes", pred=None, gids=None,
+              budget: int = 0, seed: int = 0, salt: int = 0) -> int:
+    """Add sum_{j in K_i} A(i, j) to ``out[i]`` for every gather point with a cone, exactly or, where
+    a gather point has more than ``budget`` candidates, from a stratified subset of them
+    (:func:`cone_strata`); returns the pair count."""
     cosc = np.asarray(cones.cos)
     if gids is None:
         gids = np.nonzero((cosc < 1.5) & (slice_id < len(start) - 1))[0]
+    gslice = slice_id[gids].astype(np.int64)
+    strata = None
+    if budget > 0 and len(gids):
+        strata = cone_strata(start[gslice + 1] - start[gslice], gids, budget, seed, salt)
+        if strata[0].max() <= 1:
+            strata = None
+    weight = mi.Float(strata[0].astype(np.float32)) if strata is not None else None
     pairs = 0
     t0 = time.perf_counter()
-    for _, i, j in cone_pairs(A, cones, gids, slice_id[gids].astype(np.int64), start, cand, pred):
-        dr.scatter_reduce(dr.ReduceOp.Add, out, A.element(i, j), i)
+    for g, i, j in cone_pairs(A, cones, gids, gslice, start, cand, pred, strata):
+        value = A.element(i, j)
+        if weight is not None:
+            value *= dr.gather(mi.Float, weight, g)
+        dr.scatter_reduce(dr.ReduceOp.Add, out, value, i)
         dr.eval(out)
         pairs += dr.width(i)
     dr.sync_thread()

@@ -89,6 +89,9 @@ class LobeSplit:
     v_start: np.ndarray | None = None
     v_cand: np.ndarray | None = None
     masked: int = 0
+    #: most candidates a gather point tests per list, beyond which it tests a stratified subset
+    #: (:func:`~lightslice_mi.lightslice.lobes.cone_strata`; 0 = all: the exact sums)
+    budget: int = 0
 
     def in_vpl_cone(self, A: TransportMatrix):
         vc = self.vpl_cones
@@ -145,7 +148,7 @@ def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: 
     return Reduced(A.rows_tensor(reps, stage="slice_sampling", mono=mono), reps)
 
 
-def lobe_lists(A: TransportMatrix, slices: Slices) -> LobeSplit | None:
+def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0) -> LobeSplit | None:
     """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`) of gather points and of VPLs, with
     each slice's candidate VPLs (a slice's lists depend on its own gather points only); None where the
     scene has no such lobes."""
@@ -155,7 +158,7 @@ def lobe_lists(A: TransportMatrix, slices: Slices) -> LobeSplit | None:
     if cones is None and vc is None:
         return None
     r = slices.count
-    split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64))
+    split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64), budget=budget)
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
         split.group_id, split.group_slice = cone_groups(cones, split.slice_ids, r)
@@ -164,10 +167,11 @@ def lobe_lists(A: TransportMatrix, slices: Slices) -> LobeSplit | None:
     return split
 
 
-def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced) -> tuple[Reduced, LobeSplit | None]:
+def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced,
+                budget: int = 0) -> tuple[Reduced, LobeSplit | None]:
     """:func:`lobe_lists`, and R without the VPLs in each row's gather-point cone or whose VPL cone
     holds it."""
-    split = lobe_lists(A, slices)
+    split = lobe_lists(A, slices, budget)
     if split is None:
         return reduced, None
     reps_np = np.asarray(reduced.reps).astype(np.int64)
@@ -266,7 +270,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     if cones is not None:
         with timed(times, "lobes"):
             lobe_pairs = grouped_cone_sums(A, cones, lobes.group_id, lobes.group_slice, lobes.c_start,
-                                           lobes.cand, estimate)
+                                           lobes.cand, estimate, budget=lobes.budget, seed=seed)
     if in_vc is not None:
         def only_vc(i, j):
             hit = in_vc(i, j)
@@ -275,7 +279,8 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
         all_g = np.nonzero(lobes.slice_ids < slices.count)[0]
         with timed(times, "vpl_lobes"):
             lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand,
-                                    estimate, stage="vpl_lobes", pred=only_vc, gids=all_g)
+                                    estimate, stage="vpl_lobes", pred=only_vc, gids=all_g,
+                                    budget=lobes.budget, seed=seed, salt=1)
     if res.active and c_max > 0:
         # the resampled gather points have no cone of their own (glossy_without_cone); a chosen VPL
         # whose cone holds the gather point is dropped after the choice, the pair being summed above
@@ -298,6 +303,7 @@ class Settings:
     lobes: bool
     glossy_samples: int
     glossy_candidates: int
+    lobe_candidates: int = 0
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
@@ -342,7 +348,7 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
     lobes = None
     with timed(times, "lobe_setup", A.progress):
         if settings.lobes:
-            reduced, lobes = split_lobes(A, slices, reduced)
+            reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates)
     with timed(times, "initial_clustering", A.progress):
         initial = cluster_columns(reduced.R, int(round(settings.initial_fraction * settings.columns)), seed)
     # glossy gather points without a lobe cone resample K choices of M candidates per cluster
@@ -421,7 +427,7 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     lobes = None
     with timed(times, "lobe_setup"):
         if settings.lobes:
-            lobes = lobe_lists(A, slices)
+            lobes = lobe_lists(A, slices, settings.lobe_candidates)
     glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
     res = settings.resampling(glossy)  # decided on the whole frame's gather points, as stage 3 does
     glossy = glossy[local[glossy] != INVALID_SLICE]
