@@ -392,8 +392,8 @@ def cone_strata(ncand: np.ndarray, gids: np.ndarray, budget: int, seed: int,
     budget, from a first one drawn uniformly in 0 .. q - 1 per gather point (stream ``LOBE_SUBSET``,
     ``salt`` per kind of list), and its pairs weigh q. Each candidate is then kept with probability
     exactly 1 / q, so the sums stay unbiased; the lists follow the VPLs' Morton order, so the kept
-    VPLs are spread over the cone. ``budget`` 0 keeps every candidate."""
-    stride = np.maximum(ncand // budget, 1) if budget > 0 else np.ones(len(gids), np.int64)
+    VPLs are spread over the cone. ``budget`` > 0 (0, the exact sums, needs no strata)."""
+    stride = np.maximum(ncand // budget, 1)
     u = numpy_rng(seed, Stream.LOBE_SUBSET, salt).random(int(gids.max()) + 1 if len(gids) else 0)[gids]
     first = np.minimum((u * stride).astype(np.int64), stride - 1)
     return stride.astype(np.int64), first
