@@ -100,3 +100,37 @@ def test_glass_in_a_scene_with_instances():
     inst = np.asarray(mi.render(_pane_and_box(True), integrator=mi.load_dict(integ), spp=2))
     assert flat.mean() > 0
     assert np.abs(flat - inst).max() <= 1e-4 * flat.max()
+
+
+def test_glass_box_gate_keeps_every_crossing_ray():
+    """The bounding-box gate of the glass queries (``_crosses_boxes``) never drops a segment that enters
+    a box, a flat pane's padded one included, and drops those that pass by."""
+    from lightslice_mi.core.kernel import _crosses_boxes
+
+    rng = np.random.default_rng(3)
+    boxes = [([-0.5, -0.2, -0.3], [0.5, 0.2, 0.3]), ([1.0, -1e-4, -1.0], [3.0, 1e-4, 1.0])]
+    o = rng.uniform(-4, 4, (20000, 3))
+    d = rng.uniform(-4, 4, (20000, 3))
+    d[::7, 1] = 0.0  # rays parallel to a box face
+    maxt = np.where(np.arange(20000) % 5 == 0, np.inf, 1.0)
+    ray = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
+    ray.maxt = mi.Float(maxt)
+    gate = np.asarray(_crosses_boxes(ray, boxes))
+    def crosses(grow: float) -> np.ndarray:  # Liang-Barsky clipping in float64, boxes grown by ``grow``
+        hit = np.zeros(len(o), bool)
+        for lo, hi in boxes:
+            lo, hi = np.array(lo) - grow, np.array(hi) + grow
+            t0, t1 = np.zeros(len(o)), maxt.copy()
+            for a in range(3):
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ta, tb = (lo[a] - o[:, a]) / d[:, a], (hi[a] - o[:, a]) / d[:, a]
+                flat = d[:, a] == 0
+                inside = (o[:, a] >= lo[a]) & (o[:, a] <= hi[a])
+                t0 = np.where(flat, np.where(inside, t0, np.inf), np.maximum(t0, np.minimum(ta, tb)))
+                t1 = np.where(flat, t1, np.minimum(t1, np.maximum(ta, tb)))
+            hit |= t0 <= t1
+        return hit
+
+    assert gate[crosses(-1e-5)].all()
+    assert not gate[~crosses(1e-3)].any()
+    assert gate.sum() > 200  # the two directions of the test both have rays

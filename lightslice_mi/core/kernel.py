@@ -52,6 +52,10 @@ ROWS_PER_LAUNCH = 1 << 18
 MIN_LANES = 1 << 17
 #: Most glass surfaces a shadow ray crosses (a double-glazed window is four interfaces).
 MAX_GLASS_CROSSINGS = 8
+#: Glass shapes whose own bounding boxes gate the glass queries of a shadow ray (beyond: their union),
+#: and the boxes' padding as a fraction of the scene diagonal.
+MAX_GLASS_BOXES = 16
+GLASS_BOX_PAD = 1e-4
 
 PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
 #: (row, slot) -> (weighted value, mask): a stage's own evaluation of its slots (see ``accumulate``).
@@ -120,6 +124,29 @@ def _split_scene(scene: mi.Scene, glass: list[bool]) -> tuple[mi.Scene | None, m
 def _shadow_ray(it: mi.Interaction3f, p: mi.Point3f, w: mi.Vector3f, is_dir: mi.Bool) -> mi.Ray3f:
     """The shadow ray from ``it`` to ``p``, or along ``w`` where ``is_dir``."""
     return dr.select(is_dir, it.spawn_ray(w), it.spawn_ray_to(p))
+
+
+def _glass_boxes(shapes: list[mi.Shape], diagonal: float) -> list[tuple[list[float], list[float]]]:
+    """Bounding boxes of the glass shapes, padded by ``GLASS_BOX_PAD`` x the scene diagonal (a flat
+    pane's box has no thickness); their union when there are more than ``MAX_GLASS_BOXES``."""
+    pad = GLASS_BOX_PAD * diagonal
+    boxes = [(np.asarray(b.min) - pad, np.asarray(b.max) + pad) for b in (s.bbox() for s in shapes)]
+    if len(boxes) > MAX_GLASS_BOXES:
+        boxes = [(np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))]
+    return [(lo.tolist(), hi.tolist()) for lo, hi in boxes]
+
+
+def _crosses_boxes(ray: mi.Ray3f, boxes: list[tuple[list[float], list[float]]]) -> mi.Bool:
+    """The segment [0, maxt] of ``ray`` may cross one of ``boxes`` (slab test; true where the test is
+    undefined, so it never rejects a ray that crosses)."""
+    inv = dr.rcp(ray.d)
+    hit = mi.Bool(False)
+    for lo, hi in boxes:
+        t0, t1 = (mi.Point3f(lo) - ray.o) * inv, (mi.Point3f(hi) - ray.o) * inv
+        near, far = dr.minimum(t0, t1), dr.maximum(t0, t1)
+        t_near, t_far = dr.max(near), dr.min(far)
+        hit |= ~(t_far < dr.maximum(t_near, 0.0)) & ~(t_near > ray.maxt)
+    return hit
 
 
 def passes_light(bsdf: mi.BSDF | None) -> bool:
@@ -210,6 +237,8 @@ class TransportMatrix:
             # where the scene could not be split, the glass is recognised by its shape
             self._glass_shapes = ([] if self._glass_scene is not None else
                                   [mi.ShapePtr(sh) for sh, g in zip(shapes, glass, strict=True) if g])
+            self._glass_boxes = _glass_boxes([sh for sh, g in zip(shapes, glass, strict=True) if g],
+                                             self.diagonal)
         self.progress: Callable[[str, float], None] | None = None
 
     @property
@@ -319,6 +348,8 @@ class TransportMatrix:
         if split:
             active &= ~self._opaque_scene.ray_test(ray, active)
         v = dr.select(active, mi.Spectrum(1.0), mi.Spectrum(0.0))
+        if split:  # a packet whose rays all pass by the glass skips the loop
+            active &= _crosses_boxes(ray, self._glass_boxes)
 
         def cond(ray, v, crossings, active):
             return active
