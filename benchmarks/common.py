@@ -108,6 +108,8 @@ def write_results(name: str, data: dict[str, Any], markdown: str) -> tuple[Path,
 def md_table(rows: list[dict[str, Any]], columns: list[tuple[str, str]]) -> str:
     """A markdown table from dict rows; columns = [(key, header)]; floats get 3 significant digits."""
     def fmt(v: Any) -> str:
+        if v is None:
+            return "-"
         if isinstance(v, float):
             return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.0f}"
         return str(v)

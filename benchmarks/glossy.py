@@ -46,6 +46,9 @@ SETTINGS = {
     "cone subset 2048": {"lobe_candidates": 2048},
     "cone subset 1024": {"lobe_candidates": 1024},
     "cone subset 512": {"lobe_candidates": 512},
+    "cone ring 0.5": {"lobe_ring": 0.5},
+    "cone ring 0.25": {"lobe_ring": 0.25},
+    "cone ring 0.125": {"lobe_ring": 0.125},
 }
 #: Settings run when --settings is not given.
 DEFAULT_SETTINGS = ("resample (default)", "average K=4", "shared (paper)")

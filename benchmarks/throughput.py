@@ -11,7 +11,8 @@ integrator's chunked kernel. The ratio is the share of raw ray throughput the in
 
 ``--stages`` does the same for LightSlice's own shadow-ray stages after a render at its defaults: the
 reconstruction's pairs (each gather point and its slice's representatives) through the element kernel
-and as bare shadow rays (``accumulate(..., raw=True)``), once in the coherent row order the integrator
+and as bare shadow rays (``accumulate(..., raw=True)``; in a scene with glass also as bare rays with
+their queries through the glass, ``raw="glass"``), once in the coherent row order the integrator
 uses and once in image order; and slice sampling's full rows (``rows_tensor``) against bare rays on the
 same rows. ``--every N`` keeps the reconstruction's pairs of every N-th slice (HD frames: both rates
 on a sample of the slices). Writes ``results/<name>.md`` / ``.json``.
@@ -126,22 +127,25 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int, every: 
         few = min(1024, dr.width(order))
         head = dr.gather(mi.UInt32, rows, dr.arange(mi.UInt32, few))
 
-        def run(raw: bool, rows: mi.UInt32) -> None:
+        def run(raw: bool | str, rows: mi.UInt32) -> None:
             # the element kernel as the reconstruction runs it; bare rays through the tiled driver
             if raw:
-                A.accumulate(c_max, pairs, order=rows, raw=True)
+                A.accumulate(c_max, pairs, order=rows, raw=raw)
             else:
                 A.accumulate_rows(c_max, pairs, rows)
 
-        for raw in (False, True):  # compile first, on a few rows
+        kinds = (False, True, "glass") if A.glass else (False, True)
+        for raw in kinds:  # compile first, on a few rows
             run(raw, head)
-        for raw in (False, True):
+        for raw in kinds:
             A.stats = type(A.stats)()
             secs[raw] = _timed(lambda raw=raw, rows=rows: run(raw, rows))
         n = A.stats.elements
+        glass = {"glass_M_s": n / secs["glass"] / 1e6, "ratio_glass": secs["glass"] / secs[False]} \
+            if A.glass else {"glass_M_s": None, "ratio_glass": None}
         out.append({**base, "stage": "reconstruction", "order": name, "pairs": n,
                     "element_M_s": n / secs[False] / 1e6, "raw_M_s": n / secs[True] / 1e6,
-                    "ratio": secs[True] / secs[False]})
+                    "ratio": secs[True] / secs[False], **glass})
     reps = last.reduced.reps
     n_el = dr.width(reps) * A.n
     A.rows_tensor(dr.gather(mi.UInt32, reps, dr.arange(mi.UInt32, 2)))
@@ -177,7 +181,11 @@ def main(argv: list[str] | None = None) -> None:
         cols = [("scene", "scene"), ("resolution", "resolution"), ("spp", "spp"), ("vpls", "VPLs"),
                 ("stage", "stage"), ("order", "row order"), ("pairs", "pairs"),
                 ("element_M_s", "element kernel (M/s)"), ("raw_M_s", "bare shadow rays (M/s)"),
-                ("ratio", "element / raw rate")]
+                ("ratio", "element / raw rate"), ("glass_M_s", "bare rays through glass (M/s)"),
+                ("ratio_glass", "element / through-glass rate")]
+        for r in rows:  # slice sampling, scenes without glass
+            r.setdefault("glass_M_s", None)
+            r.setdefault("ratio_glass", None)
         table = md_table(rows, cols)
         print(table)
         write_results(args.name, {"rows": rows, "every": args.every},

@@ -48,6 +48,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         Prop("lobe_candidates", int, 0, "Most candidate VPLs a gather point tests against a lobe cone;\n"
              "a longer list is cut to every q-th candidate, q = length // lobe_candidates, from a\n"
              "random first one, weighted q (see above); 0 = all, the exact sums.", 0, 1 << 30),
+        Prop("lobe_ring", float, 1.0, "Share of a gather point's lobe-cone VPLs outside the inner half of\n"
+             "the cone's angle that are summed: each by a coin, weighted 1 / lobe_ring (unbiased; see\n"
+             "above); 1 = all, the exact sums.", 0.0, 1.0, low_open=True),
         Prop("glossy_samples", int, 1, "Shadow rays per cluster of glossy gather points without a lobe\n"
              "cone: independent choices, averaged (see above).", 1, 64),
         Prop("glossy_candidates", int, 8, "Candidates per choice among which a glossy gather point picks\n"
@@ -89,7 +92,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     inside the emission-lobe cone of a glossy VPL. A gather point tests its cone against a list of
     candidate VPLs; where that list is longer than ``lobe_candidates`` (if set), the cone's sum is
     estimated from a stratified subset of it, every q-th candidate from a random first one, each pair
-    weighted q (unbiased; faster, noisier on glossy pixels). Glossy gather points whose
+    weighted q (unbiased; faster, noisier on glossy pixels). With ``lobe_ring`` < 1 the VPLs of a cone
+    outside its inner half-angle (the lobe's tail) are each summed with that probability and weighted
+    by its inverse, while those in the inner cone (the lobe's peak) are all summed. Glossy gather points whose
     lobe is too wide for a cone choose, ``glossy_samples`` times per cluster, one VPL among
     ``glossy_candidates`` drawn from the cluster, by their own unshadowed contribution (resampling).
     Lambertian scenes have none of these and render as without. The measurements behind each default
@@ -137,7 +142,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def settings(self) -> Settings:
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
                         self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
-                        self.lobe_candidates)
+                        self.lobe_candidates, self.lobe_ring)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

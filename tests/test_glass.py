@@ -134,3 +134,41 @@ def test_glass_box_gate_keeps_every_crossing_ray():
     assert gate[crosses(-1e-5)].all()
     assert not gate[~crosses(1e-3)].any()
     assert gate.sum() > 200  # the two directions of the test both have rays
+
+
+def test_bare_rays_through_glass_are_the_kernels_visibility():
+    """``accumulate(..., raw="glass")`` (the benchmarks' bare rays through glass) traces the queries V
+    makes: its sums equal the kernel's V on the pane scene, where plain bare rays stop at the pane."""
+    import drjit as dr
+
+    from lightslice_mi.core.gather import sample_gather_points
+    from lightslice_mi.core.kernel import TransportMatrix
+    from lightslice_mi.core.vpl import VPLKind, generate_vpls
+
+    scene = _pane_scene(SLAB)
+    integ = mi.load_dict({"type": "vpl", "num_vpls": 500, "max_depth": 2})
+    sensor = scene.sensors()[0]
+    sampler, _ = integ.prepare(sensor=sensor, seed=0, spp=1)
+    gp = sample_gather_points(integ, scene, sensor, sampler, 2)
+    vpls = generate_vpls(scene, 500, 2, 0)
+    A = TransportMatrix(scene, gp, vpls, integ.clamp, 2)
+    assert A.glass
+    n = vpls.count
+
+    def pairs(i, k):
+        return k, mi.Float(1.0), mi.Bool(True)
+
+    through = np.asarray(A.accumulate(n, pairs, raw="glass"))[0]
+    plain = np.asarray(A.accumulate(n, pairs, raw=True))[0]
+    i = dr.repeat(dr.arange(mi.UInt32, A.m), n)
+    j = dr.tile(dr.arange(mi.UInt32, n), A.m)
+    row = A.row(i)
+    p = dr.gather(mi.Point3f, vpls.p, j)
+    w = dr.gather(mi.Vector3f, vpls.n, j)
+    is_dir = dr.gather(mi.UInt32, vpls.kind, j) == VPLKind.DIRECTIONAL
+    v = A._transmittance(row.it, p, w, is_dir, row.active)
+    v_rows = np.asarray(dr.block_reduce(dr.ReduceOp.Add, v, n))[0]
+    valid = np.asarray(gp.valid)
+    assert np.allclose(through[valid], v_rows[valid], rtol=1e-4)
+    assert plain[valid].max() == 0.0  # every VPL is behind the pane
+    assert through[valid].min() > 0.5 * n * 0.9  # most rays reach their VPL through it

@@ -17,6 +17,7 @@ from lightslice_mi.lightslice.lobes import (
     cone_sums,
     in_cone,
     in_vpl_cone,
+    inner_cones,
     lobe_cones,
     vpl_cone_candidates,
     vpl_lobe_cones,
@@ -82,6 +83,37 @@ def test_cone_subsets_are_unbiased():
     assert se > 0  # the subsets differ between seeds
     assert abs(total.mean() - exact[gids].sum()) < 3 * se
     np.testing.assert_allclose(sums(budget, 5)[0], sums(budget, 5)[0], rtol=1e-6, atol=1e-9)  # per seed
+
+
+def test_thinned_cone_rings_are_unbiased():
+    # The outer ring of each cone thinned by a coin per pair (kept with probability p, weight 1 / p),
+    # the inner cone summed in full: the mean over seeds is the exact cone sum within its standard
+    # error, every inner pair is kept, and p = 1 gives the exact sums.
+    A, sid, r = _matrix(load(STAIRCASE, 32, 18, 1), 3000)
+    cones = lobe_cones(A.gp)
+    start, cand = cone_candidates(A, cones, sid, r)
+
+    def sums(ring: float, seed: int) -> tuple[np.ndarray, int]:
+        out = dr.zeros(mi.Spectrum, A.m)
+        pairs = cone_sums(A, cones, sid, start, cand, out, seed=seed, ring=ring)
+        return np.asarray(out).sum(axis=0), pairs
+
+    exact, all_pairs = sums(1.0, 0)
+    np.testing.assert_allclose(sums(1.0, 3)[0], exact, rtol=1e-6, atol=1e-9)
+    gids = np.nonzero(np.asarray(cones.cos) < 1.5)[0]
+    n = A.n
+    idx = dr.arange(mi.UInt32, A.m * n)
+    inner_pairs = int(dr.count(in_cone(A, inner_cones(cones), idx // n, idx % n))[0])
+    assert 0 < inner_pairs < 0.6 * all_pairs
+    draws = [sums(0.25, seed) for seed in range(24)]
+    ring_pairs = all_pairs - inner_pairs
+    for _, p in draws:  # the inner pairs and about a quarter of the ring's
+        assert abs(p - inner_pairs - 0.25 * ring_pairs) < 5 * np.sqrt(0.25 * 0.75 * ring_pairs)
+    total = np.array([d[gids].sum() for d, _ in draws])
+    se = total.std(ddof=1) / np.sqrt(len(total))
+    assert se > 0
+    assert abs(total.mean() - exact[gids].sum()) < 3 * se
+    np.testing.assert_allclose(sums(0.25, 5)[0], sums(0.25, 5)[0], rtol=1e-6, atol=1e-9)  # per seed
 
 
 def test_vpl_lobe_split_is_exact():

@@ -382,15 +382,20 @@ class TransportMatrix:
                                    labels=("ray", "v", "crossings", "active"), label="glass_shadow_ray")
         return v
 
-    def shadow_ray_only(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True) -> mi.Spectrum:
-        """V(i, j) alone, as 1 or 0, with only the gathers the ray needs: the raw ray cost of the pairs
-        (i, j), what :meth:`element` is measured against (``accumulate(..., raw=True)``)."""
+    def shadow_ray_only(self, i: mi.UInt32, j: mi.UInt32, active: mi.Bool | bool = True,
+                        glass: bool = False) -> mi.Spectrum:
+        """V(i, j) alone, with only the gathers the ray needs: the raw ray cost of the pairs (i, j),
+        what :meth:`element` is measured against (``accumulate(..., raw=True)``). A plain ``ray_test``
+        (1 or 0) on the whole scene, or with ``glass`` the queries V makes through glass (the same
+        as the plain test in a scene without glass)."""
         it = dr.zeros(mi.SurfaceInteraction3f)
         it.p = dr.gather(mi.Point3f, self.gp.si.p, i, active)
         it.n = dr.gather(mi.Normal3f, self.gp.si.n, i, active)
         p = dr.gather(mi.Point3f, self.vpls.p, j, active)
         w = dr.gather(mi.Vector3f, self.vpls.n, j, active)
         is_dir = dr.gather(mi.UInt32, self.vpls.kind, j, active) == VPLKind.DIRECTIONAL
+        if glass and self.glass:
+            return self._transmittance(it, p, w, is_dir, mi.Bool(active))
         return mi.Spectrum(dr.select(self._unoccluded(it, p, w, is_dir, active), 1.0, 0.0))
 
     def _gather_bsdf(self, row: Row, w: mi.Vector3f, active: mi.Bool) -> mi.Spectrum:
@@ -423,7 +428,7 @@ class TransportMatrix:
     # ------------------------------------------------------------------------------------------
     def accumulate(self, cols_per_row: int, pairs: PairFn | None, rows: int | None = None,
                    stage: str = "elements", out: mi.Spectrum | None = None,
-                   order: mi.UInt32 | None = None, raw: bool = False, slot_major: bool = True,
+                   order: mi.UInt32 | None = None, raw: bool | str = False, slot_major: bool = True,
                    evaluate: EvalFn | None = None) -> mi.Spectrum:
         """sum_k w(i, k) A(i, j(i, k)) for every row i < ``rows`` (or every row listed in ``order``),
         k < ``cols_per_row``.
@@ -440,7 +445,8 @@ class TransportMatrix:
         row's slots in consecutive lanes instead: better where the rows are scattered (a pixel subset)
         and the slots are columns along the VPLs' Morton curve. Tiles hold at most ``self.chunk``
         elements; offsets are opaque so every tile reuses one compiled kernel. ``raw=True`` traces only
-        the shadow rays of the same pairs (:meth:`shadow_ray_only`). ``evaluate(i, k) -> (value, mask)``
+        the shadow rays of the same pairs (:meth:`shadow_ray_only`), ``raw="glass"`` them and their
+        queries through glass. ``evaluate(i, k) -> (value, mask)``
         replaces ``pairs`` where a stage computes its slots' weighted values itself (one shadow ray
         per slot whose mask is set).
         """
@@ -459,7 +465,8 @@ class TransportMatrix:
                 value, act = evaluate(i, tile.k)
             else:
                 j, w, act = pairs(i, tile.k)
-                value = self.shadow_ray_only(i, j, act) if raw else self.element(i, j, act) * w
+                value = (self.shadow_ray_only(i, j, act, glass=raw == "glass") if raw else
+                         self.element(i, j, act) * w)
             hit = dr.select(act, mi.UInt32(1), mi.UInt32(0))
             if tile.src is not None:  # row-major re-read of the slot-major tile: one block per row
                 dr.eval(value, hit)

@@ -35,6 +35,7 @@ class Stream(IntEnum):
     REFERENCE_BOOTSTRAP = 0xB007  # its bootstrap resamples
     GLOSSY_RESAMPLING = 0x6105  # glossy gather points' choice among their candidates in a cluster
     LOBE_SUBSET = 0x10BE  # first candidate of each lobe cone's stratified subset
+    LOBE_RING = 0x121C  # coins of the pairs in the outer ring of a lobe cone
 
 
 #: Particle batches per render (the streams PARTICLES .. PARTICLES + PARTICLE_BATCHES - 1).
@@ -46,6 +47,13 @@ def pcg32(seed: int, size: int, stream: int) -> mi.PCG32:
     state = (seed * 0x9E3779B97F4A7C15 + stream * 0xD1B54A32D192ED03) & 0xFFFFFFFFFFFFFFFF
     seq = dr.arange(mi.UInt64, size) + mi.UInt64(stream << 40)
     return mi.PCG32(size, initstate=mi.UInt64(state), initseq=seq)
+
+
+def pair_uniform(i: mi.UInt32, j: mi.UInt32, seed: int, stream: int) -> mi.Float:
+    """A uniform number in [0, 1) per (i, j) pair, the same in every kernel that asks for it (a TEA
+    hash of i and j keyed by (seed, stream); the key is opaque, so no seed compiles a new kernel)."""
+    key = (int(seed) * 0x9E3779B1 + int(stream) * 0x85EBCA77) & 0xFFFFFFFF
+    return mi.sample_tea_float32(i, j ^ dr.opaque(mi.UInt32, key), 4)
 
 
 def numpy_rng(seed: int, stream: int, *extra: int) -> np.random.Generator:

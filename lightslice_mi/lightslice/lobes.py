@@ -51,7 +51,7 @@ import numpy as np
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
-from lightslice_mi.core.rng import Stream, numpy_rng
+from lightslice_mi.core.rng import Stream, numpy_rng, pair_uniform
 from lightslice_mi.core.vpl import VPLKind
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
@@ -65,6 +65,9 @@ LOBE_TAIL = 8.0
 SMOOTH_ANGLE = 0.6
 #: cos of "no cone" (above any dot product).
 NO_CONE = 2.0
+#: The inner part of a lobe cone, summed exactly when its outer ring is thinned (``ring`` < 1 in
+#: :func:`cone_sums`): the VPLs within this fraction of the cone's half-angle.
+RING_INNER = 0.5
 #: Lanes per chunk of gather point x candidate tests.
 CHUNK = 1 << 22
 #: Most tests in one group of :func:`cone_pairs` (lane offsets stay below 2^32).
@@ -401,7 +404,7 @@ def cone_strata(ncand: np.ndarray, gids: np.ndarray, budget: int, seed: int,
 
 def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
                       start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes",
-                      budget: int = 0, seed: int = 0) -> int:
+                      budget: int = 0, seed: int = 0, ring: float = 1.0) -> int:
     """:func:`cone_sums` over the groups of :func:`cone_groups`, with each group's candidates from
     :func:`group_candidates`, in batches of groups of at most ``GROUP_LIST_TESTS`` group tests, so
     the lists held at once stay bounded whatever the image size; returns the pair count."""
@@ -424,18 +427,33 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
         gids = np.sort(members[first[b0]:first[b1]])
         local = np.full(len(group_id), b1 - b0, np.int64)
         local[gids] = group_id[gids] - b0
-        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids, budget=budget, seed=seed)
+        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids, budget=budget, seed=seed,
+                           ring=ring)
         del g_start, g_cand
         b0 = b1
     return pairs
 
 
+def inner_cones(cones: LobeCones, fraction: float = RING_INNER) -> LobeCones:
+    """The cones K_i narrowed to ``fraction`` of their half-angles (the peak of each lobe)."""
+    c = cones.cos
+    inner = dr.select(c < 1.5, dr.cos(dr.acos(dr.clip(c, -1.0, 1.0)) * fraction), c)
+    return LobeCones(axis=cones.axis, cos=inner, count=cones.count)
+
+
 def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start: np.ndarray,
               cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes", pred=None, gids=None,
-              budget: int = 0, seed: int = 0, salt: int = 0) -> int:
+              budget: int = 0, seed: int = 0, salt: int = 0, ring: float = 1.0) -> int:
     """Add sum_{j in K_i} A(i, j) to ``out[i]`` for every gather point with a cone, exactly or, where
     a gather point has more than ``budget`` candidates, from a stratified subset of them
-    (:func:`cone_strata`); returns the pair count."""
+    (:func:`cone_strata`); returns the pair count.
+
+    ``ring`` < 1 thins the outer ring of each cone: a VPL of K_i outside its inner cone
+    (:func:`inner_cones`, where the lobe's peak is) is kept with probability ``ring`` by a coin per
+    pair (stream ``LOBE_RING``), drawn in the test kernel so that dropped pairs cost no element, and a
+    kept one weighs 1 / ``ring``. Each pair's expected weight stays 1, so the sums stay unbiased
+    (``pred`` replaces the cone test, and no ring is thinned, where given).
+    """
     cosc = np.asarray(cones.cos)
     if gids is None:
         gids = np.nonzero((cosc < 1.5) & (slice_id < len(start) - 1))[0]
@@ -446,12 +464,23 @@ def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start:
         if strata[0].max() <= 1:
             strata = None
     weight = mi.Float(strata[0].astype(np.float32)) if strata is not None else None
+    inner = None
+    if ring < 1.0 and pred is None:
+        inner = inner_cones(cones)
+
+        def pred(i: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+            hit = in_cone(A, cones, i, j)
+            coin = pair_uniform(i, j, seed, Stream.LOBE_RING) < dr.opaque(mi.Float, ring)
+            keep = in_cone(A, inner, i, j, hit) | coin
+            return hit & keep
     pairs = 0
     t0 = time.perf_counter()
     for g, i, j in cone_pairs(A, cones, gids, gslice, start, cand, pred, strata):
         value = A.element(i, j)
         if weight is not None:
             value *= dr.gather(mi.Float, weight, g)
+        if inner is not None:
+            value *= dr.select(in_cone(A, inner, i, j), 1.0, dr.opaque(mi.Float, 1.0 / ring))
         dr.scatter_reduce(dr.ReduceOp.Add, out, value, i)
         dr.eval(out)
         pairs += dr.width(i)

@@ -92,6 +92,8 @@ class LobeSplit:
     #: most candidates a gather point tests per list, beyond which it tests a stratified subset
     #: (:func:`~lightslice_mi.lightslice.lobes.cone_strata`; 0 = all: the exact sums)
     budget: int = 0
+    #: keep probability of the pairs in the outer ring of a gather point's cone (1: all)
+    ring: float = 1.0
 
     def in_vpl_cone(self, A: TransportMatrix):
         vc = self.vpl_cones
@@ -148,7 +150,7 @@ def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: 
     return Reduced(A.rows_tensor(reps, stage="slice_sampling", mono=mono), reps)
 
 
-def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0) -> LobeSplit | None:
+def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float = 1.0) -> LobeSplit | None:
     """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`) of gather points and of VPLs, with
     each slice's candidate VPLs (a slice's lists depend on its own gather points only); None where the
     scene has no such lobes."""
@@ -158,7 +160,7 @@ def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0) -> LobeSplit
     if cones is None and vc is None:
         return None
     r = slices.count
-    split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64), budget=budget)
+    split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64), budget=budget, ring=ring)
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
         split.group_id, split.group_slice = cone_groups(cones, split.slice_ids, r)
@@ -168,10 +170,10 @@ def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0) -> LobeSplit
 
 
 def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced,
-                budget: int = 0) -> tuple[Reduced, LobeSplit | None]:
+                budget: int = 0, ring: float = 1.0) -> tuple[Reduced, LobeSplit | None]:
     """:func:`lobe_lists`, and R without the VPLs in each row's gather-point cone or whose VPL cone
     holds it."""
-    split = lobe_lists(A, slices, budget)
+    split = lobe_lists(A, slices, budget, ring)
     if split is None:
         return reduced, None
     reps_np = np.asarray(reduced.reps).astype(np.int64)
@@ -270,7 +272,8 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     if cones is not None:
         with timed(times, "lobes"):
             lobe_pairs = grouped_cone_sums(A, cones, lobes.group_id, lobes.group_slice, lobes.c_start,
-                                           lobes.cand, estimate, budget=lobes.budget, seed=seed)
+                                           lobes.cand, estimate, budget=lobes.budget, seed=seed,
+                                           ring=lobes.ring)
     if in_vc is not None:
         def only_vc(i, j):
             hit = in_vc(i, j)
@@ -304,6 +307,7 @@ class Settings:
     glossy_samples: int
     glossy_candidates: int
     lobe_candidates: int = 0
+    lobe_ring: float = 1.0
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
@@ -348,7 +352,7 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
     lobes = None
     with timed(times, "lobe_setup", A.progress):
         if settings.lobes:
-            reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates)
+            reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates, settings.lobe_ring)
     with timed(times, "initial_clustering", A.progress):
         initial = cluster_columns(reduced.R, int(round(settings.initial_fraction * settings.columns)), seed)
     # glossy gather points without a lobe cone resample K choices of M candidates per cluster
@@ -427,7 +431,7 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     lobes = None
     with timed(times, "lobe_setup"):
         if settings.lobes:
-            lobes = lobe_lists(A, slices, settings.lobe_candidates)
+            lobes = lobe_lists(A, slices, settings.lobe_candidates, settings.lobe_ring)
     glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
     res = settings.resampling(glossy)  # decided on the whole frame's gather points, as stage 3 does
     glossy = glossy[local[glossy] != INVALID_SLICE]
