@@ -33,6 +33,21 @@ def _matrix(scene, nv: int):
     return A, sid, integ.last_slices.count
 
 
+def _cone_draw(A, cones, sid, start, cand, **kw) -> tuple[np.ndarray, int]:
+    """One evaluation of the cone sums (per gather point, over the channels) and its pair count."""
+    out = dr.zeros(mi.Spectrum, A.m)
+    pairs = cone_sums(A, cones, sid, start, cand, out, **kw)
+    return np.asarray(out).sum(axis=0), pairs
+
+
+def _assert_unbiased(draws: list[tuple[np.ndarray, int]], exact: np.ndarray, gids: np.ndarray) -> None:
+    """The frame's cone sums, one per seed: their mean is the exact sum within 3 standard errors."""
+    total = np.array([d[gids].sum() for d, _ in draws])
+    se = total.std(ddof=1) / np.sqrt(len(total))
+    assert se > 0  # the draws differ between seeds
+    assert abs(total.mean() - exact[gids].sum()) < 3 * se
+
+
 def test_lobe_split_is_exact():
     # I(i) = sum_{j in K_i} A(i, j) + sum_{j not in K_i} A(i, j): the per-slice candidate lists must
     # hold every VPL of every cone, or the first sum comes out short.
@@ -65,9 +80,7 @@ def test_cone_subsets_are_unbiased():
     start, cand = cone_candidates(A, cones, sid, r)
 
     def sums(budget: int, seed: int) -> tuple[np.ndarray, int]:
-        out = dr.zeros(mi.Spectrum, A.m)
-        pairs = cone_sums(A, cones, sid, start, cand, out, budget=budget, seed=seed)
-        return np.asarray(out).sum(axis=0), pairs  # per gather point, over the channels
+        return _cone_draw(A, cones, sid, start, cand, budget=budget, seed=seed)
 
     exact, all_pairs = sums(0, 0)
     # (float atomics: the sums agree to rounding, not bit for bit)
@@ -78,10 +91,7 @@ def test_cone_subsets_are_unbiased():
     assert stride.max() >= 8 and np.all((first >= 0) & (first < stride))
     draws = [sums(budget, seed) for seed in range(24)]
     assert max(p for _, p in draws) < 0.5 * all_pairs  # fewer pairs evaluated
-    total = np.array([d[gids].sum() for d, _ in draws])  # the frame's cone sums, one per seed
-    se = total.std(ddof=1) / np.sqrt(len(total))
-    assert se > 0  # the subsets differ between seeds
-    assert abs(total.mean() - exact[gids].sum()) < 3 * se
+    _assert_unbiased(draws, exact, gids)
     np.testing.assert_allclose(sums(budget, 5)[0], sums(budget, 5)[0], rtol=1e-6, atol=1e-9)  # per seed
 
 
@@ -94,9 +104,7 @@ def test_thinned_cone_rings_are_unbiased():
     start, cand = cone_candidates(A, cones, sid, r)
 
     def sums(ring: float, seed: int) -> tuple[np.ndarray, int]:
-        out = dr.zeros(mi.Spectrum, A.m)
-        pairs = cone_sums(A, cones, sid, start, cand, out, seed=seed, ring=ring)
-        return np.asarray(out).sum(axis=0), pairs
+        return _cone_draw(A, cones, sid, start, cand, seed=seed, ring=ring)
 
     exact, all_pairs = sums(1.0, 0)
     np.testing.assert_allclose(sums(1.0, 3)[0], exact, rtol=1e-6, atol=1e-9)
@@ -109,10 +117,7 @@ def test_thinned_cone_rings_are_unbiased():
     ring_pairs = all_pairs - inner_pairs
     for _, p in draws:  # the inner pairs and about a quarter of the ring's
         assert abs(p - inner_pairs - 0.25 * ring_pairs) < 5 * np.sqrt(0.25 * 0.75 * ring_pairs)
-    total = np.array([d[gids].sum() for d, _ in draws])
-    se = total.std(ddof=1) / np.sqrt(len(total))
-    assert se > 0
-    assert abs(total.mean() - exact[gids].sum()) < 3 * se
+    _assert_unbiased(draws, exact, gids)
     np.testing.assert_allclose(sums(0.25, 5)[0], sums(0.25, 5)[0], rtol=1e-6, atol=1e-9)  # per seed
 
 
