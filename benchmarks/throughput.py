@@ -142,7 +142,7 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int, every: 
             secs[raw] = _timed(lambda raw=raw, rows=rows: run(raw, rows))
         n = A.stats.elements
         glass = {"glass_M_s": n / secs["glass"] / 1e6, "ratio_glass": secs["glass"] / secs[False]} \
-            if A.glass else {"glass_M_s": None, "ratio_glass": None}
+            if A.glass else {}
         out.append({**base, "stage": "reconstruction", "order": name, "pairs": n,
                     "element_M_s": n / secs[False] / 1e6, "raw_M_s": n / secs[True] / 1e6,
                     "ratio": secs[True] / secs[False], **glass})

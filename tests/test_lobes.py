@@ -33,6 +33,15 @@ def _matrix(scene, nv: int):
     return A, sid, integ.last_slices.count
 
 
+def _staircase_cones():
+    """staircase2 at 32x18 with 3000 VPLs: its matrix, slice ids, gather-point cones and their
+    per-slice candidate lists."""
+    A, sid, r = _matrix(load(STAIRCASE, 32, 18, 1), 3000)
+    cones = lobe_cones(A.gp)
+    start, cand = cone_candidates(A, cones, sid, r)
+    return A, sid, cones, start, cand
+
+
 def _cone_draw(A, cones, sid, start, cand, **kw) -> tuple[np.ndarray, int]:
     """One evaluation of the cone sums (per gather point, over the channels) and its pair count."""
     out = dr.zeros(mi.Spectrum, A.m)
@@ -75,9 +84,7 @@ def test_cone_subsets_are_unbiased():
     # Cone sums over a stratified subset of each long candidate list (every q-th candidate from a
     # random first one, weight q): their mean over seeds is the exact cone sum, within its standard
     # error; a budget as long as every list is the exact sum itself.
-    A, sid, r = _matrix(load(STAIRCASE, 32, 18, 1), 3000)
-    cones = lobe_cones(A.gp)
-    start, cand = cone_candidates(A, cones, sid, r)
+    A, sid, cones, start, cand = _staircase_cones()
 
     def sums(budget: int, seed: int) -> tuple[np.ndarray, int]:
         return _cone_draw(A, cones, sid, start, cand, budget=budget, seed=seed)
@@ -99,9 +106,7 @@ def test_thinned_cone_rings_are_unbiased():
     # The outer ring of each cone thinned by a coin per pair (kept with probability p, weight 1 / p),
     # the inner cone summed in full: the mean over seeds is the exact cone sum within its standard
     # error, every inner pair is kept, and p = 1 gives the exact sums.
-    A, sid, r = _matrix(load(STAIRCASE, 32, 18, 1), 3000)
-    cones = lobe_cones(A.gp)
-    start, cand = cone_candidates(A, cones, sid, r)
+    A, sid, cones, start, cand = _staircase_cones()
 
     def sums(ring: float, seed: int) -> tuple[np.ndarray, int]:
         return _cone_draw(A, cones, sid, start, cand, seed=seed, ring=ring)

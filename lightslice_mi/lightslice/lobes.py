@@ -142,19 +142,26 @@ def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
     return axis, cos_c
 
 
-def in_cone(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
-            active: mi.Bool | bool = True) -> mi.Bool:
-    """Whether VPL j lies in K_i: its direction (as in A's element) within gather point i's cone."""
+def cone_cosine(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
+                active: mi.Bool | bool = True) -> mi.Float:
+    """cos of the angle between VPL j's direction from gather point i (as in A's element) and the
+    axis of K_i."""
     vp = A.vpls
     x = dr.gather(mi.Point3f, A.gp.si.p, i, active)
     axis = dr.gather(mi.Vector3f, cones.axis, i, active)
-    cos_c = dr.gather(mi.Float, cones.cos, i, active)
     p = dr.gather(mi.Point3f, vp.p, j, active)
     nv = dr.gather(mi.Vector3f, vp.n, j, active)
     is_dir = dr.gather(mi.UInt32, vp.kind, j, active) == VPLKind.DIRECTIONAL
     d = p - x
     w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dr.squared_norm(d), 1e-30)))
-    return mi.Bool(active) & (dr.dot(w, axis) >= cos_c)
+    return dr.dot(w, axis)
+
+
+def in_cone(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
+            active: mi.Bool | bool = True) -> mi.Bool:
+    """Whether VPL j lies in K_i: its direction (as in A's element) within gather point i's cone."""
+    cos_c = dr.gather(mi.Float, cones.cos, i, active)
+    return mi.Bool(active) & (cone_cosine(A, cones, i, j, active) >= cos_c)
 
 
 def in_vpl_cone(A: TransportMatrix, vc: LobeCones, i: mi.UInt32, j: mi.UInt32,
@@ -469,10 +476,10 @@ def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start:
         inner = inner_cones(cones)
 
         def pred(i: mi.UInt32, j: mi.UInt32) -> mi.Bool:
-            hit = in_cone(A, cones, i, j)
+            c = cone_cosine(A, cones, i, j)  # one direction for both cones
             coin = pair_uniform(i, j, seed, Stream.LOBE_RING) < dr.opaque(mi.Float, ring)
-            keep = in_cone(A, inner, i, j, hit) | coin
-            return hit & keep
+            keep = (c >= dr.gather(mi.Float, inner.cos, i)) | coin
+            return (c >= dr.gather(mi.Float, cones.cos, i)) & keep
     pairs = 0
     t0 = time.perf_counter()
     for g, i, j in cone_pairs(A, cones, gids, gslice, start, cand, pred, strata):
