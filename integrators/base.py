@@ -19,12 +19,13 @@ from mitsuba.ad.integrators.common import ADIntegrator
 
 from lightslice_mi import check_variant
 from lightslice_mi.backend.jit import release_memory
+from lightslice_mi.core.allocation import allocate_split
 from lightslice_mi.core.budget import check as check_budget
 from lightslice_mi.core.budget import common_parts
 from lightslice_mi.core.budget import peak as peak_parts
 from lightslice_mi.core.color import channel_luminance
 from lightslice_mi.core.gather import GatherPoints, sample_gather_points, splat
-from lightslice_mi.core.importance import PILOT_ROWS, select_vpls
+from lightslice_mi.core.importance import PILOT_ROWS, pilot_rows, select_vpls
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.region import CameraRegion, camera_region
 from lightslice_mi.core.stats import RenderStats
@@ -53,6 +54,11 @@ BASE_PROPERTIES = (
          "points, re-weighted so the estimate stays unbiased (Georgiev & Slusallek 2010,\n"
          ":mod:`lightslice_mi.core.importance`). 1 keeps every generated VPL (plain instant radiosity).",
          1, 64),
+    Prop("vpl_direct_share", float, -1.0, "Share of ``num_vpls`` that are direct VPLs (on the emitters);\n"
+         "the rest are indirect (particle-path vertices). -1 chooses it per frame from a pilot VPL set:\n"
+         "in proportion to each part's spread on the pilot gather points (Neyman allocation,\n"
+         ":mod:`lightslice_mi.core.allocation`), so a part that carries little light gets few VPLs.\n"
+         "Ignored at ``max_depth <= 2`` (all direct).", -1.0, 1.0, high_open=True),
     Prop("vpl_pilot_rows", int, PILOT_ROWS, "Pilot gather points that measure each candidate's importance\n"
          "(uniform among the valid gather points; each costs one shadow ray per candidate).", 1, 65536),
     Prop("vpl_seed", int, -1, "Seed of the VPLs (generation and selection) alone; -1 uses the render's\n"
@@ -95,6 +101,10 @@ class ManyLightsIntegrator(ADIntegrator):
         self.properties = read_props(props, self.plugin_name, type(self).PROPERTIES + BASE_PROPERTIES)
         for key, value in self.properties.items():
             setattr(self, key, value)
+        if -1.0 < self.vpl_direct_share <= 0.0:
+            raise LightsliceError(f"{self.plugin_name}: property 'vpl_direct_share' = "
+                                  f"{self.vpl_direct_share!r} is out of range (must be -1 for a "
+                                  "per-frame choice, or > 0 and < 1)")
         # ADIntegrator reads max_depth itself: hand it the validated value.
         props["max_depth"] = self.max_depth
         super().__init__(props)
@@ -174,8 +184,16 @@ class ManyLightsIntegrator(ADIntegrator):
         t0 = time.perf_counter()
         region = camera_region(scene, gp)
         vpl_seed = seed if self.vpl_seed < 0 else self.vpl_seed
+        share = self.vpl_direct_share
+        if share < 0.0:
+            split = allocate_split(scene, gp, region, self.max_depth, vpl_seed, self.aim_share, self.clamp,
+                                   pilot_rows(gp, self.vpl_pilot_rows, vpl_seed))
+            share = split.direct_share
+            stats.update(split.summary())
+            record.add_kernel(split.kernel)
+            times["vpl_allocation"] = split.seconds
         vpls = generate_vpls(scene, self.num_vpls * self.vpl_candidates, self.max_depth,
-                             vpl_seed, region, self.aim_share)
+                             vpl_seed, region, self.aim_share, share)
         dr.sync_thread()
         times["vpls"] = time.perf_counter() - t0
         useful = None

@@ -89,14 +89,14 @@ def acceptance(phi: np.ndarray, n: int, floor: float = FLOOR) -> np.ndarray:
 
 
 def select_vpls(candidates: TransportMatrix, n: int, seed: int,
-                pilot_rows: int = PILOT_ROWS, floor: float = FLOOR) -> tuple[VPLs, Selection]:
+                rows: int = PILOT_ROWS, floor: float = FLOOR) -> tuple[VPLs, Selection]:
     """n VPLs chosen among the columns of ``candidates`` by their importance (module docstring)."""
     t0 = time.perf_counter()
     vpls, gp = candidates.vpls, candidates.gp
     m = vpls.count
     if m <= n:
         return vpls, Selection(m, m, 0, float("nan"), 0.0)
-    pick = _pilot_rows(gp, pilot_rows, seed)
+    pick = pilot_rows(gp, rows, seed)
     phi = candidates.column_sums(mi.UInt32(pick.astype(np.uint32)), STAGE) if len(pick) else np.zeros(m)
     kept, scale = choose(acceptance(phi, n, floor), n, numpy_rng(seed, Stream.VPL_IMPORTANCE))
     out = take(vpls, kept, scale)
@@ -121,7 +121,8 @@ def choose(p: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray,
     return kept, scale
 
 
-def _pilot_rows(gp: GatherPoints, rows: int, seed: int) -> np.ndarray:
+def pilot_rows(gp: GatherPoints, rows: int, seed: int) -> np.ndarray:
+    """``rows`` gather points drawn uniformly among the valid ones (sorted indices)."""
     valid = np.flatnonzero(np.asarray(gp.valid, dtype=bool))
     if len(valid) == 0:
         return valid

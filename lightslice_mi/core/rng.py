@@ -24,6 +24,7 @@ class Stream(IntEnum):
     USEFULNESS = 0x05E1  # rows sampled for the VPL-usefulness diagnostic
     VPL_PILOT_ROWS = 0x9170  # pilot gather points of the importance-driven VPL selection
     VPL_IMPORTANCE = 0x1A3C  # its accept / reject coins and the uniform subset after them
+    VPL_ALLOCATION = 0xA110  # seed of the pilot VPLs that split the budget into direct and indirect
     INITIAL_CLUSTERING = 0x1C
     REFINEMENT = 0x5B1
     COUNT_SKETCH = 0xC1A5

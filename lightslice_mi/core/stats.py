@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 #: Kernel stages that set up or diagnose the VPLs rather than estimate the image.
-SETUP_STAGES = frozenset({"vpl_importance", "vpl_usefulness"})
+SETUP_STAGES = frozenset({"vpl_allocation", "vpl_importance", "vpl_usefulness"})
 
 
 @dataclass

@@ -26,10 +26,12 @@ The scene's emitters become n VPLs (Keller 1997 instant radiosity, as in the pap
   uniform per path.
 
 Budget split: ``num_vpls`` is the total. With ``max_depth <= 2`` (direct lighting only) every VPL is
-direct. Otherwise half of the budget is direct and half indirect. Particle paths are traced in batches
-until they have deposited at least the indirect half; if they deposited more, a uniform random subset
-of exactly that size is kept and re-weighted by deposited / kept, which keeps the estimate unbiased.
-Hence ``count == num_vpls`` exactly (fewer only when the scene's light paths deposit nothing).
+direct. Otherwise a share of the budget is direct and the rest indirect: half and half by default;
+the integrators choose the share per frame from a pilot (:mod:`lightslice_mi.core.allocation`).
+Particle paths are traced in batches until they have deposited at least the indirect part; if they
+deposited more, a uniform random subset of exactly that size is kept and re-weighted by
+deposited / kept, which keeps the estimate unbiased. Hence ``count == num_vpls`` exactly (fewer
+only when the scene's light paths deposit nothing).
 
 Order: the direct VPLs come first, then the indirect ones; :func:`spatially_ordered` sorts each part
 along a Morton curve (of positions, or of directions for DIRECTIONAL VPLs), so that consecutive
@@ -49,6 +51,9 @@ from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import lambertian_probe
 from lightslice_mi.core.region import CameraRegion
 from lightslice_mi.core.rng import PARTICLE_BATCHES, Stream, pcg32, sobol
+
+#: Direct share of the VPL budget when nothing chooses it: half and half.
+EVEN_SHARE = 0.5
 
 
 class VPLKind:
@@ -158,11 +163,15 @@ def spatially_ordered(vpls: VPLs) -> VPLs:
     return take(vpls, order)
 
 
-def split_budget(num_vpls: int, max_depth: int) -> tuple[int, int]:
-    """(direct, indirect) VPL counts for a total budget (module docstring)."""
+def split_budget(num_vpls: int, max_depth: int, direct_share: float = EVEN_SHARE) -> tuple[int, int]:
+    """(direct, indirect) VPL counts for a total budget (module docstring); each part gets at least one
+    VPL when there is indirect light."""
     if max_depth <= 2:
         return num_vpls, 0
-    n_direct = (num_vpls + 1) // 2
+    if direct_share == EVEN_SHARE:
+        n_direct = (num_vpls + 1) // 2
+    else:
+        n_direct = min(max(round(num_vpls * direct_share), 1), num_vpls - 1)
     return n_direct, num_vpls - n_direct
 
 
@@ -515,14 +524,16 @@ def _concat(parts: list):
 
 
 def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int,
-                  region: CameraRegion | None = None, aim_share: float = 0.0) -> VPLs:
+                  region: CameraRegion | None = None, aim_share: float = 0.0,
+                  direct_share: float = EVEN_SHARE) -> VPLs:
     """All n VPLs of a scene, deterministic for a given seed (direct first, then indirect, each part
     :func:`spatially_ordered`).
 
     With a camera ``region`` and ``aim_share > 0``, particles from infinite emitters are aimed at it
-    (:class:`Aim`); ``aim_share = 0`` emits them as Mitsuba's ``sample_ray`` does.
+    (:class:`Aim`); ``aim_share = 0`` emits them as Mitsuba's ``sample_ray`` does. ``direct_share`` is
+    the direct part of the budget (:mod:`lightslice_mi.core.allocation` chooses it per frame).
     """
-    n_direct, n_indirect = split_budget(num_vpls, max_depth)
+    n_direct, n_indirect = split_budget(num_vpls, max_depth, direct_share)
     aim = Aim.of(region, aim_share)
     table = emitter_table(scene, aim=aim)
     if not (table.power > 0).any():
