@@ -184,10 +184,11 @@ class ManyLightsIntegrator(ADIntegrator):
         t0 = time.perf_counter()
         region = camera_region(scene, gp)
         vpl_seed = seed if self.vpl_seed < 0 else self.vpl_seed
+        pick = pilot_rows(gp, self.vpl_pilot_rows, vpl_seed)  # the split's and the selection's rows
         share = self.vpl_direct_share
         if share < 0.0:
             split = allocate_split(scene, gp, region, self.max_depth, vpl_seed, self.aim_share, self.clamp,
-                                   pilot_rows(gp, self.vpl_pilot_rows, vpl_seed))
+                                   pick)
             share = split.direct_share
             stats.update(split.summary())
             record.add_kernel(split.kernel)
@@ -200,7 +201,7 @@ class ManyLightsIntegrator(ADIntegrator):
         if self.vpl_candidates > 1:
             progress.update("VPL importance", 0.0)
             pool = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
-            vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed, self.vpl_pilot_rows)
+            vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed, pick)
             useful = selection.usefulness
             stats.update(selection.summary())
             record.add_kernel(pool.stats.by_stage)

@@ -32,7 +32,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -108,6 +107,5 @@ def allocate_split(scene: mi.Scene, gp: GatherPoints, region: CameraRegion | Non
     A = TransportMatrix(scene, gp, pilot, clamp, max_depth)
     rows = np.asarray(A.rows_tensor(mi.UInt32(pilot_rows.astype(np.uint32)), STAGE, mono=True))
     s_d, s_i = spreads(rows.reshape(len(pilot_rows), pilot.count), pilot.n_direct)
-    dr.sync_thread()
     return Split(neyman_share(s_d, s_i), s_d, s_i, pilot.count, time.perf_counter() - t0,
                  dict(A.stats.by_stage))

@@ -88,15 +88,15 @@ def acceptance(phi: np.ndarray, n: int, floor: float = FLOOR) -> np.ndarray:
     return np.clip(phi / hi, p_min, 1.0)
 
 
-def select_vpls(candidates: TransportMatrix, n: int, seed: int,
-                rows: int = PILOT_ROWS, floor: float = FLOOR) -> tuple[VPLs, Selection]:
-    """n VPLs chosen among the columns of ``candidates`` by their importance (module docstring)."""
+def select_vpls(candidates: TransportMatrix, n: int, seed: int, pick: np.ndarray,
+                floor: float = FLOOR) -> tuple[VPLs, Selection]:
+    """n VPLs chosen among the columns of ``candidates`` by their importance on the pilot gather points
+    ``pick`` (:func:`pilot_rows`; module docstring)."""
     t0 = time.perf_counter()
-    vpls, gp = candidates.vpls, candidates.gp
+    vpls = candidates.vpls
     m = vpls.count
     if m <= n:
         return vpls, Selection(m, m, 0, float("nan"), 0.0)
-    pick = pilot_rows(gp, rows, seed)
     phi = candidates.column_sums(mi.UInt32(pick.astype(np.uint32)), STAGE) if len(pick) else np.zeros(m)
     kept, scale = choose(acceptance(phi, n, floor), n, numpy_rng(seed, Stream.VPL_IMPORTANCE))
     out = take(vpls, kept, scale)

@@ -168,10 +168,9 @@ def split_budget(num_vpls: int, max_depth: int, direct_share: float = EVEN_SHARE
     VPL when there is indirect light."""
     if max_depth <= 2:
         return num_vpls, 0
-    if direct_share == EVEN_SHARE:
-        n_direct = (num_vpls + 1) // 2
-    else:
-        n_direct = min(max(round(num_vpls * direct_share), 1), num_vpls - 1)
+    n_direct = math.floor(num_vpls * direct_share + 0.5)  # half of an odd budget rounds up
+    if num_vpls >= 2:
+        n_direct = min(max(n_direct, 1), num_vpls - 1)
     return n_direct, num_vpls - n_direct
 
 
