@@ -116,6 +116,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scenes", nargs="*", default=None)
     ap.add_argument("--quick", action="store_true", help="two scenes, 3 seeds, 20k VPLs only")
     ap.add_argument("--no-100k", action="store_true", help="leave out the 100k-VPL rows")
+    ap.add_argument("--only-100k", action="store_true", help="leave out the 20k-VPL rows")
+    ap.add_argument("--full-100k", action="store_true",
+                    help="the 100k rows vary the render seed too (their ratio then averages the pixel noise)")
     ap.add_argument("--defaults-only", action="store_true",
                     help="only the default settings (no rows with every VPL kept or without aiming)")
     ap.add_argument("--out", default=None, help="result name (default placement or placement_quick)")
@@ -128,6 +131,8 @@ def main(argv: list[str] | None = None) -> None:
     # (VPLs, aim_share, vpl_candidates): the defaults, then plain instant radiosity, then no aiming.
     settings = [(20_000, 0.9, 4)] + ([] if args.defaults_only else [(20_000, 0.9, 1), (20_000, 0.0, 4)]) + \
         ([] if args.quick or args.no_100k else [(100_000, 0.9, 4)])
+    if args.only_100k:
+        settings = [s for s in settings if s[0] == 100_000]
     out = args.out or ("placement_quick" if args.quick else "placement")
     rows, data = [], {"resolution": [w, h], "spp": args.spp, "path_spp": args.path_spp, "seeds": seeds,
                       "scenes": {}}
@@ -141,9 +146,9 @@ def main(argv: list[str] | None = None) -> None:
         for num_vpls, share, cands in settings:
             if share == 0.0 and not aims:
                 continue  # aiming does not apply to this scene: the row would repeat the aimed one
-            # 100k renders cost 5x: only the VPL seeds vary there (the ratio then rests on one set of
-            # gather points, whose pixel noise the 20k rows' "cv over seeds" shows)
-            pixel_seeds = num_vpls < 100_000
+            # 100k renders cost 5x: by default only the VPL seeds vary there (the ratio then rests on one
+            # set of gather points, whose pixel noise the 20k rows' "cv over seeds" shows)
+            pixel_seeds = num_vpls < 100_000 or args.full_100k
             run = vpl_runs(scene, num_vpls, share, cands, seeds, args.spp, pixel_seeds)
             aims = run["aims"]
             ratio = np.asarray(run["means"]) / ref
@@ -175,7 +180,9 @@ def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: 
     md = (f"`vpl` (max_depth 8) against Mitsuba's `path` at {args.path_spp} spp, {w}x{h}, {args.spp} gather "
           f"points per pixel, {seeds} seeds per row. ratio = mean over seeds of image mean / path mean; "
           "cv = coefficient of variation of the image mean over seeds (pixels and VPLs vary; the "
-          "100k rows render only the VPL seeds, and their ratio comes from those); "
+          + ("100k rows too); " if args.full_100k else
+             "100k rows render only the VPL seeds, and their ratio comes from those); ")
+          +
           "cv VPL seeds = the same with the render seed fixed and `vpl_seed` varied (the same "
           "gather points, only the VPLs vary; 90 % interval: chi-square, Wilson-Hilferty); "
           "candidates = `vpl_candidates` (1: every generated VPL kept, "
