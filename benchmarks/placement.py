@@ -177,12 +177,12 @@ def main(argv: list[str] | None = None) -> None:
 
 def _write(out: str, data: dict, rows: list[dict], args, w: int, h: int, seeds: int, seconds: float) -> None:
     data["seconds"] = seconds
+    rows_100k = "100k rows too" if args.full_100k else \
+        "100k rows render only the VPL seeds, and their ratio comes from those"
     md = (f"`vpl` (max_depth 8) against Mitsuba's `path` at {args.path_spp} spp, {w}x{h}, {args.spp} gather "
           f"points per pixel, {seeds} seeds per row. ratio = mean over seeds of image mean / path mean; "
           "cv = coefficient of variation of the image mean over seeds (pixels and VPLs vary; the "
-          + ("100k rows too); " if args.full_100k else
-             "100k rows render only the VPL seeds, and their ratio comes from those); ")
-          +
+          f"{rows_100k}); "
           "cv VPL seeds = the same with the render seed fixed and `vpl_seed` varied (the same "
           "gather points, only the VPLs vary; 90 % interval: chi-square, Wilson-Hilferty); "
           "candidates = `vpl_candidates` (1: every generated VPL kept, "

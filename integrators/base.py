@@ -58,7 +58,7 @@ BASE_PROPERTIES = (
          "the rest are indirect (particle-path vertices). -1 chooses it per frame from a pilot VPL set:\n"
          "in proportion to each part's spread on the pilot gather points (Neyman allocation,\n"
          ":mod:`lightslice_mi.core.allocation`), so a part that carries little light gets few VPLs.\n"
-         "Ignored at ``max_depth <= 2`` (all direct).", -1.0, 1.0, high_open=True),
+         "Ignored at ``max_depth <= 2`` (all direct).", 0.0, 1.0, low_open=True, high_open=True, auto=-1.0),
     Prop("vpl_pilot_rows", int, PILOT_ROWS, "Pilot gather points that measure each candidate's importance\n"
          "(uniform among the valid gather points; each costs one shadow ray per candidate).", 1, 65536),
     Prop("vpl_seed", int, -1, "Seed of the VPLs (generation and selection) alone; -1 uses the render's\n"
@@ -101,10 +101,6 @@ class ManyLightsIntegrator(ADIntegrator):
         self.properties = read_props(props, self.plugin_name, type(self).PROPERTIES + BASE_PROPERTIES)
         for key, value in self.properties.items():
             setattr(self, key, value)
-        if -1.0 < self.vpl_direct_share <= 0.0:
-            raise LightsliceError(f"{self.plugin_name}: property 'vpl_direct_share' = "
-                                  f"{self.vpl_direct_share!r} is out of range (must be -1 for a "
-                                  "per-frame choice, or > 0 and < 1)")
         # ADIntegrator reads max_depth itself: hand it the validated value.
         props["max_depth"] = self.max_depth
         super().__init__(props)

@@ -31,6 +31,8 @@ class Prop:
     high: float | None = None
     low_open: bool = False  # low itself is not allowed
     high_open: bool = False  # high itself is not allowed
+    #: a value outside the range that means "chosen automatically" (e.g. -1), or None
+    auto: Any = None
 
     def range_text(self) -> str:
         parts = []
@@ -38,7 +40,8 @@ class Prop:
             parts.append(f"{'>' if self.low_open else '>='} {self.low}")
         if self.high is not None:
             parts.append(f"{'<' if self.high_open else '<='} {self.high}")
-        return " and ".join(parts)
+        text = " and ".join(parts)
+        return text if self.auto is None else f"{self.auto} (automatic) or {text}"
 
     def read(self, props: mi.Properties, plugin: str) -> Any:
         """The property's value from ``props`` (or its default), validated."""
@@ -62,7 +65,7 @@ class Prop:
             raise LightsliceError(f"{plugin}: property '{name}' must be true or false, got {value!r}")
         low_bad = self.low is not None and (value <= self.low if self.low_open else value < self.low)
         high_bad = self.high is not None and (value >= self.high if self.high_open else value > self.high)
-        if low_bad or high_bad:
+        if (low_bad or high_bad) and value != self.auto:
             raise LightsliceError(f"{plugin}: property '{name}' = {value!r} is out of range "
                                   f"(must be {self.range_text()})")
         return value
