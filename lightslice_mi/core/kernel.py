@@ -537,7 +537,7 @@ class TransportMatrix:
                                       mode="symbolic")
                 i = dr.gather(mi.UInt32, i, dr.arange(mi.UInt32, cur))
             dr.scatter_reduce(dr.ReduceOp.Add, out, acc, i)
-            total = dr.sum(hits, mode="evaluated")
+            total = dr.sum(mi.UInt64(hits), mode="evaluated")  # a launch may hold >= 2^32 pairs
             dr.eval(out, total)
             requested += int(total[0]) if dr.width(total) else 0
             if self.progress is not None:
