@@ -377,6 +377,36 @@ def test_select_representatives_global_weights(scene):
     check_weights(scene, res, a0.numpy()[None, :])
 
 
+def _one_cluster(norms: list[float]) -> mi.TensorXf:
+    """A reduced matrix of one row whose columns have the given norms (grey, so every norm is exact)."""
+    Rn = np.repeat(np.asarray(norms, np.float32)[None, :, None], 3, axis=2) / np.sqrt(3.0)
+    return mi.TensorXf(Rn.astype(np.float32))
+
+
+def test_a_clusters_representatives_are_stratified():
+    # column 0 holds 3/4 of the cluster's norm: of 4 stratified draws (u, u + 1/4, u + 2/4, u + 3/4
+    # mod 1) exactly 3 land on it for every seed; independent draws would give 0-4 of them
+    R = _one_cluster([3.0, 0.5, 0.25, 0.25])
+    assign = mi.UInt32(np.zeros(4, np.uint32))
+    for seed in range(40):
+        col = MC.select_representatives_global(R, assign, 4, seed=seed).rep_col.numpy()[:4]
+        assert (col == 0).sum() == 3, (seed, col)
+
+
+def test_each_stratified_representative_is_drawn_in_proportion_to_the_norms():
+    # the marginal of every sample t alone is q_j / sum_C q (each gather point's estimate unbiased)
+    norms = np.array([4.0, 2.0, 1.0, 1.0])
+    R = _one_cluster(list(norms))
+    assign = mi.UInt32(np.zeros(4, np.uint32))
+    K, s = 600, 3
+    cols = np.array([MC.select_representatives_global(R, assign, s, seed=k).rep_col.numpy()[:s]
+                     for k in range(K)])
+    p = norms / norms.sum()
+    for t in range(s):
+        f = np.bincount(cols[:, t], minlength=4) / K
+        assert (np.abs(f - p) < 4 * np.sqrt(p * (1 - p) / K)).all(), (t, f, p)
+
+
 def test_min_local_share_and_cut_sample_keep_invariants(scene):
     # RGB clustering: the approximations are measured against the exact algorithm on the same
     # coordinates (this matrix's random hue per VPL is a worst case for luminance clustering)

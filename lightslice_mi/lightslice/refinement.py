@@ -524,10 +524,12 @@ def check_num_reps(num_reps: int, seed) -> int:
 def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: int, seed: int,
                 num_reps: int, batch_slices: int | None, nbins: int = DEFAULT_BINS, want_assign: bool = False,
                 min_share: float = 0.0, sample: int = 0, local_share: float = 0.0,
-                luminance: bool = False, subset: SliceSubset | None = None) -> PerSliceClusters:
+                luminance: bool = False, subset: SliceSubset | None = None,
+                stratified: bool = False) -> PerSliceClusters:
     """Refine every slice (rows[i]: the rows of R forming L_i) from the clusters ``assign`` to
     ``budget`` clusters, in batches of slices (planned from the memory budget when ``batch_slices`` is
-    None), and draw ``num_reps`` representatives per cluster; the driver behind
+    None), and draw ``num_reps`` representatives per cluster (``stratified``: see
+    :func:`~lightslice_mi.lightslice.representatives.draw_representatives`); the driver behind
     :func:`refine_clusters` and MRCS's global split and representatives. With ``subset``, R holds
     only some rows of the whole reduced matrix and ``rows`` only some of its slices
     (:func:`refine_subset`)."""
@@ -565,7 +567,7 @@ def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: 
         batch.refine()
         if want_assign:
             assignment[a:b] = batch.assignment()
-        num_cl[a:b] = draw_representatives(batch, num_reps, c_alloc, out_col, out_w)
+        num_cl[a:b] = draw_representatives(batch, num_reps, c_alloc, out_col, out_w, stratified)
         del batch
         stats["batches"] += 1
     c_max = max(1, int(num_cl.max()))

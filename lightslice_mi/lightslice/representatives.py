@@ -6,7 +6,8 @@ probability times the cluster's norm: the estimate of a gather point x in S_i is
 
     sum_k sum_t  w[slot(i, k, t)] A(x, col[slot(i, k, t)]) / s,   slot(i, k, t) = (i c_max + k) s + t,
 
-unbiased for any partition. Random numbers are keyed by (seed, slice, cluster, sample).
+unbiased for any partition. Random numbers are keyed by (seed, slice, cluster, sample); with
+``stratified`` the s draws of a cluster share one uniform u, shifted to u + t/s (mod 1) for sample t.
 """
 
 from __future__ import annotations
@@ -21,12 +22,19 @@ from lightslice_mi.errors import LightsliceError
 from lightslice_mi.lightslice.arrays import to_np, u32, uniform64
 
 
-def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, out_w: mi.Float) -> np.ndarray:
+def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, out_w: mi.Float,
+                         stratified: bool = False) -> np.ndarray:
     """Draw ``num_reps`` representatives per cluster over all its members, with probability
     proportional to the global norm ||R_j|| (the paper), or, with ``local_share`` = a > 0, to the
     mixture (1 - a) ||R_j|| / sum_p ||R_p|| + a ||L_j^i|| / sum_p ||L_p^i|| of the global and the
     slice's local norm (the local norm follows the slice's own rows, e.g. a glossy highlight seen
     only there; the global part keeps every column with ||R_j|| > 0 drawable).
+
+    With ``stratified`` the s draws of a cluster are systematic: sample t takes the uniform
+    u + t/s (mod 1) of one u per cluster. Each draw alone still has the probability above, so every
+    gather point's estimate stays unbiased, and the s draws that a pixel's s samples average cover the
+    cluster's distribution evenly (a column holding a share p of it is drawn floor(s p) or
+    ceil(s p) times instead of Binomial(s, p)).
 
     Writes slot (slice*c_max + k)*s + t of ``out_col``/``out_w``; returns the clusters with a
     representative per slice.
@@ -82,7 +90,12 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
         gslice = batch.slices_b[bi]
         key_np = ((batch.ids_b[bi].astype(np.uint64) << np.uint64(40))
                   | (ki.astype(np.uint64) << np.uint64(16)))
-        uu = uniform64(dr.gather(mi.UInt64, mi.UInt64(key_np), cidx) | mi.UInt64(t), batch.seed)
+        key = dr.gather(mi.UInt64, mi.UInt64(key_np), cidx)
+        if stratified:
+            uu = uniform64(key, batch.seed) + mi.Float64(t) * dr.opaque(mi.Float64, 1.0 / num_reps)
+            uu = dr.select(uu >= 1.0, uu - 1.0, uu)
+        else:
+            uu = uniform64(key | mi.UInt64(t), batch.seed)
         beg = dr.gather(mi.UInt64, mi.UInt64(P_beg[bi, ki]), cidx)
         wcl = dr.gather(mi.UInt64, mi.UInt64(Wc[bi, ki]), cidx)
         start_l = dr.gather(mi.UInt32, u32(base_pos[bi, ki]), cidx)

@@ -27,18 +27,22 @@ from lightslice_mi.lightslice.refinement import (
 from lightslice_mi.lightslice.split_kernels import DEFAULT_BINS
 
 
-def select_representatives_global(R: mi.TensorXf, assign: mi.UInt32, num_reps: int, seed: int
-                                  ) -> PerSliceClusters:
+def select_representatives_global(R: mi.TensorXf, assign: mi.UInt32, num_reps: int, seed: int,
+                                  stratified: bool = True) -> PerSliceClusters:
     """MRCS reconstruction: one cluster set for the whole image, ``num_reps`` representatives per cluster.
 
-    Same sampling and weights as :func:`refine_clusters` (probability ||R_j||, weight
+    Same probability and weights as :func:`refine_clusters` (probability ||R_j||, weight
     sum_{p in C} ||R_p|| / ||R_j||), returned as a :class:`PerSliceClusters` with a single "slice"
-    (r = 1): index ``k*s + t``.
+    (r = 1): index ``k*s + t``. With ``stratified`` (the default) the s draws of a cluster are
+    systematic (:func:`~lightslice_mi.lightslice.representatives.draw_representatives`): the s samples
+    of a pixel, which use representatives t = 0..s-1, then cover each of the image's few large
+    clusters evenly instead of drawing its columns independently.
     """
     r, n = check_reduced(R)
     num_reps = check_num_reps(num_reps, seed)
     rows = np.zeros((1, 1), np.int64)  # local rows are irrelevant without refinement
-    return run_batches(R, rows, assign, budget=0, seed=seed, num_reps=num_reps, batch_slices=1)
+    return run_batches(R, rows, assign, budget=0, seed=seed, num_reps=num_reps, batch_slices=1,
+                       stratified=bool(stratified))
 
 
 def projected_matrix(R: mi.TensorXf, proj_dim: int, seed: int) -> mi.TensorXf:
