@@ -33,9 +33,11 @@ class MRCSIntegrator(ManyLightsIntegrator):
        by sampling clustering with the cost of eq. (2) (the same kernel as LightSlice's initial
        clustering), the rest by top-down splitting of the highest-cost cluster (LightSlice's split
        kernel applied to the whole of R).
-    3. s = spp representatives per cluster, drawn proportional to ||R_j|| with weight
+    3. s = spp representatives per cluster, each drawn proportional to ||R_j|| with weight
        (sum_{p in C} ||R_p||) / ||R_j||; sample t of every pixel uses representative t, and every
-       representative is rendered as a full column (all pixels).
+       representative is rendered as a full column (all pixels). The s draws of a cluster are
+       stratified (one uniform u, sample t takes u + t/s mod 1), so a pixel's s samples cover
+       each cluster evenly; each draw alone keeps its probability, so the estimate stays unbiased.
 
 """ + parameter_table(PROPERTIES, BASE_NAMES)
 
