@@ -28,6 +28,7 @@ from lightslice_mi.lightslice.planning import (
     keeps_prepass,
 )
 from lightslice_mi.lightslice.refinement import PerSliceClusters
+from lightslice_mi.lightslice.resampling import COMPACT
 from lightslice_mi.lightslice.slicing import Slices
 
 
@@ -56,6 +57,10 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         Prop("glossy_candidates", int, 8, "Candidates per choice among which a glossy gather point picks\n"
              "by its own unshadowed contribution (resampling, see above); 1 = the slice's shared\n"
              "representative, as in the paper.", 1, 64),
+        Prop("glossy_compact", float, COMPACT, "A glossy gather point takes one candidate (its own\n"
+             "representative) in clusters whose angular radius, seen from it, is below this fraction of\n"
+             "the angle over which its BSDF varies there (see above); 0 = every cluster takes\n"
+             "``glossy_candidates``.", 0.0, 1.0),
     )
     __doc__ = r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
 
@@ -96,7 +101,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     outside its inner half-angle (the lobe's tail) are each summed with that probability and weighted
     by its inverse, while those in the inner cone (the lobe's peak) are all summed. Glossy gather points whose
     lobe is too wide for a cone choose, ``glossy_samples`` times per cluster, one VPL among
-    ``glossy_candidates`` drawn from the cluster, by their own unshadowed contribution (resampling).
+    ``glossy_candidates`` drawn from the cluster, by their own unshadowed contribution (resampling);
+    where a cluster is small, seen from the gather point, against the angle over which its BSDF
+    varies there, the gather point takes one candidate, its own representative, instead.
     Lambertian scenes have none of these and render as without. The measurements behind each default
     are in ``docs/design.md``.
 
@@ -142,7 +149,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def settings(self) -> Settings:
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
                         self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
-                        self.lobe_candidates, self.lobe_ring)
+                        self.lobe_candidates, self.lobe_ring, self.glossy_compact)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

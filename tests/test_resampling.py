@@ -17,7 +17,14 @@ from lightslice_mi.lightslice.pipeline import (
     sample_slices,
     slice_gather_points,
 )
-from lightslice_mi.lightslice.resampling import Resampling, resample_eval
+from lightslice_mi.lightslice.resampling import (
+    COMPACT,
+    ClusterSpread,
+    Resampling,
+    candidates_for,
+    lobe_widths,
+    resample_eval,
+)
 from lightslice_mi.lightslice.slicing import INVALID_SLICE
 
 
@@ -108,7 +115,7 @@ def _solve(A: TransportMatrix, seed: int, res: Resampling, columns: int = 40):
     reduced = sample_slices(A, slices, 0, 8)
     initial = cluster_columns(reduced.R, columns // 3, seed)
     glossy = glossy_without_cone(A.gp, None)
-    clusters, _ = refine_slices(reduced.R, slices, initial, columns, 8, seed, A.gp.spp * res.draws, 0.8)
+    clusters, _ = refine_slices(reduced.R, slices, initial, columns, 8, seed, res.slots(A.gp.spp), 0.8)
     estimate, _ = reconstruct(A, slices, clusters, glossy, res, None, seed, {})
     return np.asarray(estimate, np.float64).T, glossy, reduced
 
@@ -126,7 +133,8 @@ def test_resampled_estimate_is_unbiased_on_staircase2():
     A = _glossy_matrix()
     runs = []
     for seed in range(1, 41):
-        est, glossy, reduced = _solve(A, seed, Resampling(1, 8), columns=300)
+        # with the scouts: the compact clusters take one candidate, the others eight
+        est, glossy, reduced = _solve(A, seed, Resampling(1, 8, COMPACT), columns=300)
         runs.append(est[glossy].sum(0))
     assert len(glossy) > 0.1 * A.m
     norms = np.asarray(reduced.R).reshape(reduced.R.shape[0], A.n, -1)
@@ -153,3 +161,49 @@ def test_lambertian_rows_keep_the_shared_representatives_exactly():
     diffuse = np.setdiff1d(np.arange(A.m), glossy)
     np.testing.assert_allclose(resampled[diffuse], shared[diffuse], rtol=1e-6, atol=1e-9)
     assert not np.array_equal(resampled[glossy], shared[glossy])
+
+
+def test_compact_clusters_take_one_candidate():
+    # x at the origin, shading normal +z, seen from +z: the mirror axis is +z; lobe width 0.1 rad
+    n = 6
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    si.wi = mi.Vector3f(0, 0, 1)
+    row = Row(dr.arange(mi.UInt32, n), mi.Bool(True), si, None, None, None, None, None, si, None)
+    # (mode, center, radius): along the axis small / wide, off the axis wide, directional small /
+    # wide, mixed
+    mode = mi.UInt32([1, 1, 1, 2, 2, 0])
+    center = mi.Vector3f([0, 0, 10, 0, 0, 0], [0, 0, 0, 0, 0, 0], [10, 10, 1, 1, 1, 10])
+    radius = mi.Float([0.1, 1.0, 1.0, 0.01, 0.05, 0.0])
+    spread = ClusterSpread(mode, center, radius, dr.full(mi.Float, 0.1, n))
+    got = np.asarray(candidates_for(row, spread, dr.arange(mi.UInt32, n), 8, 0.25, mi.Bool(True)))
+    np.testing.assert_array_equal(got, [1, 8, 1, 1, 8, 8])
+    assert 0.1 / 10 < 0.25 * 0.1 < 1.0 / 10  # the first two sit on either side of the bound
+
+
+def _plane_gather_points(alpha: float):
+    from lightslice_mi.core.gather import sample_gather_points
+
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 30,
+                   "to_world": mi.ScalarTransform4f().look_at([0, -3, 2], [0, 0, 0], [0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16}},
+        "plane": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(5),
+                  "bsdf": {"type": "roughconductor", "alpha": alpha}},
+        "light": {"type": "point", "position": [0, 0, 3]},
+    })
+    integ = mi.load_dict({"type": "vpl", "num_vpls": 10, "max_depth": 2})
+    sensor = scene.sensors()[0]
+    sampler, _ = integ.prepare(sensor=sensor, seed=0, spp=1)
+    return scene, sample_gather_points(integ, scene, sensor, sampler, 2)  # the scene owns the BSDFs
+
+
+def test_lobe_widths_follow_the_roughness():
+    widths = []
+    for alpha in (0.05, 0.15, 0.4):
+        _scene, gp = _plane_gather_points(alpha)
+        ids = np.nonzero(np.asarray(gp.valid & ~gp.lambert))[0]
+        assert len(ids) > 100
+        widths.append(float(np.median(np.asarray(lobe_widths(gp, ids))[ids])))
+    assert widths[0] < widths[1] < widths[2], widths

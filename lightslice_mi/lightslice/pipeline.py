@@ -40,7 +40,7 @@ from lightslice_mi.lightslice.lobes import (
 )
 from lightslice_mi.lightslice.planning import use_luminance
 from lightslice_mi.lightslice.refinement import PerSliceClusters, SliceSubset, refine_clusters, refine_subset
-from lightslice_mi.lightslice.resampling import Resampling, resample
+from lightslice_mi.lightslice.resampling import COMPACT, Resampling, resample
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
     Slices,
@@ -308,10 +308,12 @@ class Settings:
     glossy_candidates: int
     lobe_candidates: int = 0
     lobe_ring: float = 1.0
+    glossy_compact: float = COMPACT
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
-        return Resampling(self.glossy_samples, self.glossy_candidates) if len(glossy) else Resampling()
+        return (Resampling(self.glossy_samples, self.glossy_candidates, self.glossy_compact) if len(glossy)
+                else Resampling())
 
 
 @dataclass
@@ -366,7 +368,7 @@ def slice_stages(A: TransportMatrix, g: GlobalStages, settings: Settings, seed: 
     release_memory()  # the refinement's batches and the reconstruction reuse nothing of stages 1-3
     with timed(times, "refinement", A.progress):
         clusters, k = refine_slices(g.reduced.R, g.slices, g.initial, settings.columns, settings.neighbors,
-                                    seed, A.gp.spp * g.res.draws, settings.local_share)
+                                    seed, g.res.slots(A.gp.spp), settings.local_share)
     release_memory()
     estimate, lobe_pairs = reconstruct(A, g.slices, clusters, g.glossy, g.res, g.lobes, seed, times)
     return SliceEstimate(estimate, clusters.num_clusters, k, lobe_pairs, clusters.stats, clusters)
@@ -437,7 +439,7 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     glossy = glossy[local[glossy] != INVALID_SLICE]
     with timed(times, "refinement"):
         clusters = refine_subset(mi.TensorXf(task.rows), task.local_rows, task.subset, mi.UInt32(task.assign),
-                                 settings.columns, seed, gp.spp * res.draws, settings.local_share)
+                                 settings.columns, seed, res.slots(gp.spp), settings.local_share)
     release_memory()
     estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times)
     values = np.asarray(dr.gather(type(estimate), estimate, mi.UInt32(task.gather_points)))

@@ -22,6 +22,19 @@ cluster, the variance of the shared one divided by about K (``glossy_samples``).
 The selection is streamed (a reservoir of one): candidate c replaces the kept one with probability
 w_c / (w_1 + ... + w_c), with a uniform keyed by (seed, gather point, cluster, selection, candidate)
 from the stream ``GLOSSY_RESAMPLING``, so the choice does not depend on lane order or threads.
+
+**Compact clusters take one candidate.** Resampling helps where x's BSDF varies across C_k as seen
+from x. Most clusters are small seen from x: their VPLs span an angle rho_k much smaller than the
+scale on which f_x varies there, which is the lobe's width theta_x inside the lobe and the angle
+theta_k between C_k and the lobe's axis outside it (a lobe's tail falls as a power of that angle).
+Where rho_k < ``glossy_compact`` x max(theta_x, theta_k), f_x is nearly constant over C_k, the M weights
+differ only by what the shared estimator already follows, and the gather point takes M = 1: the
+shared estimator with its own representative, one element instead of M. rho_k and the direction of
+C_k come from ``Resampling.scouts`` extra representatives of each cluster, drawn like the others but
+never used as candidates (:func:`cluster_spread`), and theta_x from a probe of the BSDF on rings
+about the mirror direction (:func:`lobe_widths`). The choice of M depends only on the scouts and the
+probe, which are independent of the candidates, and both M = 1 and M > 1 are unbiased given it: so
+the estimate stays unbiased whatever the rule decides.
 """
 
 from __future__ import annotations
@@ -33,9 +46,25 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.core.color import luminance
+from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import EvalFn, Row, ShadowRay, TransportMatrix, coherent_order
 from lightslice_mi.core.rng import Stream
+from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
+
+#: Scouts per cluster and slice whose spread decides where a glossy gather point resamples.
+SCOUTS = 16
+#: Default of ``glossy_compact``: a cluster is compact for x where its angular radius is below this
+#: fraction of the scale on which x's BSDF varies there (module docstring). A lobe that falls as
+#: theta^-4 (a GGX tail) then changes by at most ~2x across the cluster.
+COMPACT = 0.1
+#: Ring angles (radians from the mirror direction) at which :func:`lobe_widths` probes a lobe.
+WIDTH_ANGLES = (0.03, 0.06, 0.1, 0.15, 0.22, 0.33, 0.5, 0.75)
+#: Width of a lobe that never falls to half its peak within ``WIDTH_ANGLES``, or that has no peak
+#: above twice its smooth level: such a BSDF varies on the scale of the hemisphere.
+SMOOTH_WIDTH = 1.0
+#: Angle of the probes that measure a BSDF's smooth level (as in :mod:`.lobes`).
+SMOOTH_PROBE = 0.6
 
 
 @dataclass(frozen=True)
@@ -43,11 +72,14 @@ class Resampling:
     """How glossy gather points use their clusters: ``K`` selections of ``M`` candidates each.
 
     K = M = 1 is the paper's shared representative; M = 1, K > 1 averages K shared representatives;
-    M > 1 resamples. Stage 5 draws ``spp * K * M`` representatives per cluster (:attr:`draws`).
+    M > 1 resamples. Stage 5 draws ``spp * K * M`` representatives per cluster (:attr:`draws`), and
+    :attr:`scouts` more where clusters more compact than ``compact`` take one candidate (0: every
+    cluster takes M).
     """
 
     K: int = 1
     M: int = 1
+    compact: float = 0.0
 
     @property
     def draws(self) -> int:
@@ -59,6 +91,121 @@ class Resampling:
         """Whether glossy gather points leave the shared reconstruction for :func:`resample`."""
         return self.draws > 1
 
+    @property
+    def scouts(self) -> int:
+        """Scouts per cluster and slice (:func:`cluster_spread`): only where compact clusters exist."""
+        return SCOUTS if self.compact > 0 and self.M > 1 else 0
+
+    def slots(self, spp: int) -> int:
+        """Representatives stage 5 draws per cluster and slice: the candidates, then the scouts."""
+        return spp * self.draws + self.scouts
+
+
+@dataclass(frozen=True)
+class ClusterSpread:
+    """Per (slice, cluster) slot sl c_max + k, from its scouts: ``mode`` 1 where they are all
+    positional VPLs (``center`` their mean position, ``radius`` their RMS distance to it), 2 where
+    they are all directional (``center`` their mean direction, ``radius`` their RMS angle to it),
+    0 otherwise (mixed, or no scout: the cluster always takes M); and per gather point its lobe
+    width theta_x (:func:`lobe_widths`)."""
+
+    mode: mi.UInt32
+    center: mi.Vector3f
+    radius: mi.Float
+    width: mi.Float
+
+
+def cluster_spread(A: TransportMatrix, rep_col: mi.UInt32, rep_w: mi.Float, c_max: int, S: int,
+                   first: int) -> tuple[mi.UInt32, mi.Vector3f, mi.Float]:
+    """(mode, center, radius) of :class:`ClusterSpread` from the scouts, slots ``first`` .. S - 1
+    of every cluster's S representatives."""
+    col = np.asarray(rep_col).reshape(-1, S)[:, first:]
+    ok = np.asarray(rep_w).reshape(-1, S)[:, first:] > 0
+    vp = A.vpls
+    kind = np.asarray(vp.kind)[col]
+    p = np.stack([np.asarray(c)[col] for c in (vp.p.x, vp.p.y, vp.p.z)], -1).astype(np.float64)
+    d = np.stack([np.asarray(c)[col] for c in (vp.n.x, vp.n.y, vp.n.z)], -1).astype(np.float64)
+    is_dir = kind == VPLKind.DIRECTIONAL
+    n_dir, n_pos = (ok & is_dir).sum(1), (ok & ~is_dir).sum(1)
+    mode = np.where((n_pos > 0) & (n_dir == 0), 1, np.where((n_dir > 0) & (n_pos == 0), 2, 0))
+    cnt = np.maximum(ok.sum(1), 1)[:, None]
+    okf = ok[..., None]
+    mu = (p * okf).sum(1) / cnt
+    rad_p = np.sqrt((((p - mu[:, None]) ** 2).sum(-1) * ok).sum(1) / cnt[:, 0])
+    md = (d * okf).sum(1)
+    md /= np.maximum(np.linalg.norm(md, axis=-1, keepdims=True), 1e-12)
+    ang = np.arccos(np.clip((d * md[:, None]).sum(-1), -1.0, 1.0))
+    rad_d = np.sqrt(((ang**2) * ok).sum(1) / cnt[:, 0])
+    center = np.where((mode == 2)[:, None], md, mu).astype(np.float32)
+    radius = np.where(mode == 2, rad_d, rad_p).astype(np.float32)
+    return (mi.UInt32(mode.astype(np.uint32)), mi.Vector3f(*(center[:, c] for c in range(3))),
+            mi.Float(radius))
+
+
+def _mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
+    """The mirror direction of w_i about the shading normal, in the local frame."""
+    return mi.Vector3f(-si.wi.x, -si.wi.y, si.wi.z)
+
+
+def lobe_widths(gp: GatherPoints, gids: np.ndarray) -> mi.Float:
+    """theta_x per gather point (0 outside ``gids``): the first of ``WIDTH_ANGLES`` at which the BSDF
+    on a ring about the mirror direction has fallen to half way between its peak there and its smooth
+    level, ``SMOOTH_WIDTH`` where it never does or has no peak above twice that level."""
+    out = dr.zeros(mi.Float, gp.m)
+    if len(gids) == 0:
+        return out
+    idx = mi.UInt32(gids.astype(np.uint32))
+    si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
+    bsdf = dr.gather(mi.BSDFPtr, gp.bsdf, idx)
+    ctx = mi.BSDFContext()
+    r = _mirror(si)
+    up = mi.Vector3f(0.0, 0.0, 1.0)
+    c = dr.cross(r, up)
+    t1 = dr.select(dr.squared_norm(c) > 1e-8, dr.normalize(c), mi.Vector3f(1.0, 0.0, 0.0))
+    t2 = dr.normalize(dr.cross(r, t1))
+
+    def f(d: mi.Vector3f) -> mi.Float:
+        return luminance(bsdf.eval(ctx, si, d))
+
+    def ring(a: float) -> list[mi.Vector3f]:
+        ca, sa = float(np.cos(a)), float(np.sin(a))
+        return [r * ca + t * (s * sa) for t in (t1, t2) for s in (1.0, -1.0)]
+
+    peak = f(r)
+    s1, s2 = (f(d) for d in ring(SMOOTH_PROBE)[:2])
+    smooth = dr.minimum(f(up), dr.minimum(s1, s2))
+    half = smooth + 0.5 * (peak - smooth)
+    width = mi.Float(SMOOTH_WIDTH)
+    found = ~(peak > 2.0 * smooth)
+    for a in WIDTH_ANGLES:
+        g = dr.maximum(dr.maximum(*(f(d) for d in ring(a)[:2])), dr.maximum(*(f(d) for d in ring(a)[2:])))
+        fall = ~found & (g <= half)
+        width = dr.select(fall, a, width)
+        found |= fall
+    dr.scatter(out, width, idx)
+    dr.eval(out)
+    return out
+
+
+def candidates_for(row: Row, spread: ClusterSpread, cid: mi.UInt32, M: int, compact: float,
+                   active: mi.Bool) -> mi.UInt32:
+    """M for the gather points of ``row`` in clusters ``cid``: 1 where the cluster is more compact
+    than ``compact`` seen from x (module docstring), else M."""
+    mode = dr.gather(mi.UInt32, spread.mode, cid, active)
+    center = dr.gather(mi.Vector3f, spread.center, cid, active)
+    radius = dr.gather(mi.Float, spread.radius, cid, active)
+    width = dr.gather(mi.Float, spread.width, row.i, active)
+    x = mi.Vector3f(row.it.p)
+    dv = center - x
+    dist = dr.norm(dv)
+    positional = mode == 1
+    direction = dr.select(positional, dv * dr.rcp(dr.maximum(dist, 1e-30)), center)
+    rho = dr.select(positional, dr.atan2(radius, dist), radius)
+    axis = row.si.to_world(_mirror(row.si))
+    theta = dr.safe_acos(dr.dot(direction, axis))
+    small = active & (mode != 0) & (rho < dr.opaque(mi.Float, compact) * dr.maximum(width, theta))
+    return dr.select(small, mi.UInt32(1), mi.UInt32(M))
+
 
 def candidate_slot(base: mi.UInt32, spp: int, M: int, q: mi.UInt32, c) -> mi.UInt32:
     """Slot of candidate c of selection q for a gather point of sample t: ``base`` = the cluster's
@@ -69,8 +216,9 @@ def candidate_slot(base: mi.UInt32, spp: int, M: int, q: mi.UInt32, c) -> mi.UIn
 
 def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: mi.UInt32,
            rep_col: mi.UInt32, rep_w: mi.Float, key: mi.UInt64, salt: int,
-           active: mi.Bool) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
-    """One resampled choice of the gather points of ``row`` among M candidates (module docstring).
+           active: mi.Bool, m_lane: mi.UInt32 | None = None) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
+    """One resampled choice of the gather points of ``row`` among M candidates (module docstring),
+    or among the first ``m_lane`` <= M of them per lane.
 
     Returns (y, value, ray): the cluster's estimate is ``value`` where ``ray`` is unoccluded; the
     gather point's side of A is gathered once, and the chosen element is not evaluated again.
@@ -96,20 +244,24 @@ def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: 
              dr.zeros(mi.Bool, width), dr.zeros(mi.Bool, width))
     if M == 1:
         state = body(*state)
-    else:
+    elif m_lane is None:
         state = dr.while_loop(state, lambda c, *_: c < M, body)
+    else:
+        state = dr.while_loop(state, lambda c, *_: c < m_lane, body)
     _, wsum, y, f_y, v_y, p_y, w_y, dir_y, act_y = state
     act_y &= active & (wsum > 0) & (f_y > 0)
-    value = v_y * dr.select(act_y, wsum / (M * dr.maximum(f_y, 1e-30)), 0.0)
+    count = mi.Float(M) if m_lane is None else mi.Float(m_lane)
+    value = v_y * dr.select(act_y, wsum / (count * dr.maximum(f_y, 1e-30)), 0.0)
     return y, value, ShadowRay(p_y, w_y, dir_y, act_y)
 
 
 def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, rep_w: mi.Float,
                   c_max: int, spp: int, res: Resampling, seed: int, invalid_slice: int,
-                  exclude=None) -> EvalFn:
+                  exclude=None, spread: ClusterSpread | None = None) -> EvalFn:
     """The (gather point, lane) -> (estimate, mask) map of :func:`resample`: lane = k K + q for
-    cluster k and selection q; the estimate includes the 1 / K of the average."""
-    K, M, S = res.K, res.M, spp * res.draws
+    cluster k and selection q; the estimate includes the 1 / K of the average. With ``spread``,
+    compact clusters take one candidate (:func:`candidates_for`)."""
+    K, M, S = res.K, res.M, res.slots(spp)
     salt = stream_key(seed, Stream.GLOSSY_RESAMPLING)
 
     def evaluate(i: mi.UInt32, lane: mi.UInt32):
@@ -122,7 +274,11 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
         # key: gather point (< 2^32) | cluster lane (< 2^24) | candidate (< 2^8)
         key = (mi.UInt64(i) << 32) | (mi.UInt64(lane) << 8)
         row = A.row(i, ok)
-        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active)
+        m_lane = None
+        if spread is not None and M > 1:
+            m_lane = candidates_for(row, spread, sl * dr.opaque(mi.UInt32, c_max) + kk, M, res.compact,
+                                    row.active)
+        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, m_lane)
         if exclude is not None:
             # a pair summed elsewhere (a VPL's lobe cone): the estimate is of A without it, still
             # unbiased (the candidates' weights only need to cover it)
@@ -144,7 +300,13 @@ def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col:
     sl_np = np.asarray(slice_id)
     order = coherent_order(spp, sl_np[gids], None)
     order = dr.gather(mi.UInt32, mi.UInt32(gids.astype(np.uint32)), order)
-    evaluate = resample_eval(A, slice_id, rep_col, rep_w, c_max, spp, res, seed, invalid_slice, exclude)
+    spread = None
+    if res.scouts:
+        S, first = res.slots(spp), spp * res.draws
+        mode, center, radius = cluster_spread(A, rep_col, rep_w, c_max, S, first)
+        spread = ClusterSpread(mode, center, radius, lobe_widths(A.gp, gids))
+    evaluate = resample_eval(A, slice_id, rep_col, rep_w, c_max, spp, res, seed, invalid_slice, exclude,
+                             spread)
     before = A.stats.by_stage.get(stage, (0, 0.0))[0]
     A.accumulate(c_max * res.K, None, stage=stage, out=out, order=order, evaluate=evaluate)
     return A.stats.by_stage[stage][0] - before
