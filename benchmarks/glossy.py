@@ -33,6 +33,7 @@ from lightslice_mi.progress import set_quiet
 #: Settings compared: name -> LightSlice properties.
 SETTINGS = {
     "resample (default)": {},
+    "resample every cluster": {"glossy_compact": 0.0},
     "average K=4": {"glossy_samples": 4, "glossy_candidates": 1},
     "shared (paper)": {"glossy_samples": 1, "glossy_candidates": 1},
     "resample M=4": {"glossy_candidates": 4},
