@@ -41,7 +41,7 @@ norms), and a representative inside K_i contributes nothing. Both parts are unbi
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import drjit as dr
@@ -107,21 +107,34 @@ def vpl_lobe_cones(A: TransportMatrix) -> LobeCones:
     return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
 
 
-def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
-           ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float]:
-    wi = si.wi
-    r = mi.Vector3f(-wi.x, -wi.y, wi.z)
+def mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
+    """The mirror direction r_i of w_i about the shading normal, in the local frame."""
+    return mi.Vector3f(-si.wi.x, -si.wi.y, si.wi.z)
+
+
+def probe_rings(si: mi.SurfaceInteraction3f) -> tuple[mi.Vector3f, Callable[[float], list[mi.Vector3f]]]:
+    """r_i and ``ring(a)``: four local directions at angle a from r_i, two of them (the first pair)
+    along the horizontal tangent t1, so that they stay above the surface."""
+    r = mirror(si)
     up = mi.Vector3f(0.0, 0.0, 1.0)
     c = dr.cross(r, up)
     t1 = dr.select(dr.squared_norm(c) > 1e-8, dr.normalize(c), mi.Vector3f(1.0, 0.0, 0.0))
     t2 = dr.normalize(dr.cross(r, t1))
 
-    def f(d: mi.Vector3f) -> mi.Float:
-        return luminance(bsdf.eval(ctx, si, d, active))
-
     def ring(a: float) -> list[mi.Vector3f]:
         ca, sa = np.cos(a), np.sin(a)
         return [r * ca + t * (s * sa) for t in (t1, t2) for s in (1.0, -1.0)]
+
+    return r, ring
+
+
+def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
+           ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float]:
+    r, ring = probe_rings(si)
+    up = mi.Vector3f(0.0, 0.0, 1.0)
+
+    def f(d: mi.Vector3f) -> mi.Float:
+        return luminance(bsdf.eval(ctx, si, d, active))
 
     peak = f(r)
     # t1 is horizontal, so these probes stay above the surface: the smooth (diffuse) level

@@ -51,6 +51,7 @@ from lightslice_mi.core.kernel import EvalFn, Row, ShadowRay, TransportMatrix, c
 from lightslice_mi.core.rng import Stream
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
+from lightslice_mi.lightslice.lobes import SMOOTH_ANGLE, mirror, probe_rings
 
 #: Scouts per cluster and slice whose spread decides where a glossy gather point resamples.
 SCOUTS = 16
@@ -63,8 +64,6 @@ WIDTH_ANGLES = (0.03, 0.06, 0.1, 0.15, 0.22, 0.33, 0.5, 0.75)
 #: Width of a lobe that never falls to half its peak within ``WIDTH_ANGLES``, or that has no peak
 #: above twice its smooth level: such a BSDF varies on the scale of the hemisphere.
 SMOOTH_WIDTH = 1.0
-#: Angle of the probes that measure a BSDF's smooth level (as in :mod:`.lobes`).
-SMOOTH_PROBE = 0.6
 
 
 @dataclass(frozen=True)
@@ -123,8 +122,8 @@ def cluster_spread(A: TransportMatrix, rep_col: mi.UInt32, rep_w: mi.Float, c_ma
     ok = np.asarray(rep_w).reshape(-1, S)[:, first:] > 0
     vp = A.vpls
     kind = np.asarray(vp.kind)[col]
-    p = np.stack([np.asarray(c)[col] for c in (vp.p.x, vp.p.y, vp.p.z)], -1).astype(np.float64)
-    d = np.stack([np.asarray(c)[col] for c in (vp.n.x, vp.n.y, vp.n.z)], -1).astype(np.float64)
+    p = np.stack([np.asarray(c)[col] for c in (vp.p.x, vp.p.y, vp.p.z)], -1)
+    d = np.stack([np.asarray(c)[col] for c in (vp.n.x, vp.n.y, vp.n.z)], -1)
     is_dir = kind == VPLKind.DIRECTIONAL
     n_dir, n_pos = (ok & is_dir).sum(1), (ok & ~is_dir).sum(1)
     mode = np.where((n_pos > 0) & (n_dir == 0), 1, np.where((n_dir > 0) & (n_pos == 0), 2, 0))
@@ -142,11 +141,6 @@ def cluster_spread(A: TransportMatrix, rep_col: mi.UInt32, rep_w: mi.Float, c_ma
             mi.Float(radius))
 
 
-def _mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
-    """The mirror direction of w_i about the shading normal, in the local frame."""
-    return mi.Vector3f(-si.wi.x, -si.wi.y, si.wi.z)
-
-
 def lobe_widths(gp: GatherPoints, gids: np.ndarray) -> mi.Float:
     """theta_x per gather point (0 outside ``gids``): the first of ``WIDTH_ANGLES`` at which the BSDF
     on a ring about the mirror direction has fallen to half way between its peak there and its smooth
@@ -158,21 +152,14 @@ def lobe_widths(gp: GatherPoints, gids: np.ndarray) -> mi.Float:
     si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
     bsdf = dr.gather(mi.BSDFPtr, gp.bsdf, idx)
     ctx = mi.BSDFContext()
-    r = _mirror(si)
+    r, ring = probe_rings(si)
     up = mi.Vector3f(0.0, 0.0, 1.0)
-    c = dr.cross(r, up)
-    t1 = dr.select(dr.squared_norm(c) > 1e-8, dr.normalize(c), mi.Vector3f(1.0, 0.0, 0.0))
-    t2 = dr.normalize(dr.cross(r, t1))
 
     def f(d: mi.Vector3f) -> mi.Float:
         return luminance(bsdf.eval(ctx, si, d))
 
-    def ring(a: float) -> list[mi.Vector3f]:
-        ca, sa = float(np.cos(a)), float(np.sin(a))
-        return [r * ca + t * (s * sa) for t in (t1, t2) for s in (1.0, -1.0)]
-
     peak = f(r)
-    s1, s2 = (f(d) for d in ring(SMOOTH_PROBE)[:2])
+    s1, s2 = (f(d) for d in ring(SMOOTH_ANGLE)[:2])
     smooth = dr.minimum(f(up), dr.minimum(s1, s2))
     half = smooth + 0.5 * (peak - smooth)
     width = mi.Float(SMOOTH_WIDTH)
@@ -201,7 +188,7 @@ def candidates_for(row: Row, spread: ClusterSpread, cid: mi.UInt32, M: int, comp
     positional = mode == 1
     direction = dr.select(positional, dv * dr.rcp(dr.maximum(dist, 1e-30)), center)
     rho = dr.select(positional, dr.atan2(radius, dist), radius)
-    axis = row.si.to_world(_mirror(row.si))
+    axis = row.si.to_world(mirror(row.si))
     theta = dr.safe_acos(dr.dot(direction, axis))
     small = active & (mode != 0) & (rho < dr.opaque(mi.Float, compact) * dr.maximum(width, theta))
     return dr.select(small, mi.UInt32(1), mi.UInt32(M))
