@@ -112,34 +112,38 @@ def mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
     return mi.Vector3f(-si.wi.x, -si.wi.y, si.wi.z)
 
 
-def probe_rings(si: mi.SurfaceInteraction3f) -> tuple[mi.Vector3f, Callable[[float], list[mi.Vector3f]]]:
-    """r_i and ``ring(a)``: four local directions at angle a from r_i, two of them (the first pair)
-    along the horizontal tangent t1, so that they stay above the surface."""
+#: f(d) of :func:`probe_lobe`, and its ``ring(a)``.
+BSDFProbe = Callable[[mi.Vector3f], mi.Float]
+Rings = Callable[[float], list[mi.Vector3f]]
+
+
+def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | bool,
+               ctx: mi.BSDFContext) -> tuple[BSDFProbe, Rings, mi.Float, mi.Float]:
+    """The probe both cones and lobe widths start from: ``(f, ring, peak, smooth)``, with f(d) the
+    luminance of the BSDF towards local direction d, ``ring(a)`` four local directions at angle a
+    from the mirror direction r_i (the first pair along the horizontal tangent t1, so that they
+    stay above the surface), the peak f(r_i) and the smooth (diffuse) level: the least of f at the
+    normal and at ``SMOOTH_ANGLE`` from r_i along t1."""
     r = mirror(si)
     up = mi.Vector3f(0.0, 0.0, 1.0)
     c = dr.cross(r, up)
     t1 = dr.select(dr.squared_norm(c) > 1e-8, dr.normalize(c), mi.Vector3f(1.0, 0.0, 0.0))
     t2 = dr.normalize(dr.cross(r, t1))
 
+    def f(d: mi.Vector3f) -> mi.Float:
+        return luminance(bsdf.eval(ctx, si, d, active))
+
     def ring(a: float) -> list[mi.Vector3f]:
         ca, sa = np.cos(a), np.sin(a)
         return [r * ca + t * (s * sa) for t in (t1, t2) for s in (1.0, -1.0)]
 
-    return r, ring
+    s1, s2 = (f(d) for d in ring(SMOOTH_ANGLE)[:2])
+    return f, ring, f(r), dr.minimum(f(up), dr.minimum(s1, s2))
 
 
 def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
            ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float]:
-    r, ring = probe_rings(si)
-    up = mi.Vector3f(0.0, 0.0, 1.0)
-
-    def f(d: mi.Vector3f) -> mi.Float:
-        return luminance(bsdf.eval(ctx, si, d, active))
-
-    peak = f(r)
-    # t1 is horizontal, so these probes stay above the surface: the smooth (diffuse) level
-    s1, s2 = (f(d) for d in ring(SMOOTH_ANGLE)[:2])
-    smooth = dr.minimum(f(up), dr.minimum(s1, s2))
+    f, ring, peak, smooth = probe_lobe(si, bsdf, active, ctx)
     excess = peak - smooth
     narrow = active & (excess > PEAK_GAIN * smooth) & (excess > 0.0)
     cos_c = mi.Float(NO_CONE)
@@ -150,7 +154,7 @@ def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
         inside = narrow & ~found & (g <= dr.maximum(LOBE_TAIL * smooth, 1e-3 * excess))
         cos_c = dr.select(inside, float(np.cos(a)), cos_c)
         found |= inside
-    axis = si.to_world(r)
+    axis = si.to_world(mirror(si))
     dr.eval(axis, cos_c)
     return axis, cos_c
 

@@ -51,7 +51,7 @@ from lightslice_mi.core.kernel import EvalFn, Row, ShadowRay, TransportMatrix, c
 from lightslice_mi.core.rng import Stream
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
-from lightslice_mi.lightslice.lobes import SMOOTH_ANGLE, mirror, probe_rings
+from lightslice_mi.lightslice.lobes import mirror, probe_lobe
 
 #: Scouts per cluster and slice whose spread decides where a glossy gather point resamples.
 SCOUTS = 16
@@ -151,21 +151,13 @@ def lobe_widths(gp: GatherPoints, gids: np.ndarray) -> mi.Float:
     idx = mi.UInt32(gids.astype(np.uint32))
     si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
     bsdf = dr.gather(mi.BSDFPtr, gp.bsdf, idx)
-    ctx = mi.BSDFContext()
-    r, ring = probe_rings(si)
-    up = mi.Vector3f(0.0, 0.0, 1.0)
-
-    def f(d: mi.Vector3f) -> mi.Float:
-        return luminance(bsdf.eval(ctx, si, d))
-
-    peak = f(r)
-    s1, s2 = (f(d) for d in ring(SMOOTH_ANGLE)[:2])
-    smooth = dr.minimum(f(up), dr.minimum(s1, s2))
+    f, ring, peak, smooth = probe_lobe(si, bsdf, True, mi.BSDFContext())
     half = smooth + 0.5 * (peak - smooth)
     width = mi.Float(SMOOTH_WIDTH)
     found = ~(peak > 2.0 * smooth)
     for a in WIDTH_ANGLES:
-        g = dr.maximum(dr.maximum(*(f(d) for d in ring(a)[:2])), dr.maximum(*(f(d) for d in ring(a)[2:])))
+        p1, p2, p3, p4 = (f(d) for d in ring(a))
+        g = dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4))
         fall = ~found & (g <= half)
         width = dr.select(fall, a, width)
         found |= fall
@@ -229,16 +221,14 @@ def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: 
     state = (mi.UInt32(0), dr.zeros(mi.Float, width), dr.zeros(mi.UInt32, width), dr.zeros(mi.Float, width),
              dr.zeros(mi.Spectrum, width), dr.zeros(mi.Point3f, width), dr.zeros(mi.Vector3f, width),
              dr.zeros(mi.Bool, width), dr.zeros(mi.Bool, width))
+    count = M if m_lane is None else m_lane
     if M == 1:
         state = body(*state)
-    elif m_lane is None:
-        state = dr.while_loop(state, lambda c, *_: c < M, body)
     else:
-        state = dr.while_loop(state, lambda c, *_: c < m_lane, body)
+        state = dr.while_loop(state, lambda c, *_: c < count, body)
     _, wsum, y, f_y, v_y, p_y, w_y, dir_y, act_y = state
     act_y &= active & (wsum > 0) & (f_y > 0)
-    count = mi.Float(M) if m_lane is None else mi.Float(m_lane)
-    value = v_y * dr.select(act_y, wsum / (count * dr.maximum(f_y, 1e-30)), 0.0)
+    value = v_y * dr.select(act_y, wsum / (mi.Float(count) * dr.maximum(f_y, 1e-30)), 0.0)
     return y, value, ShadowRay(p_y, w_y, dir_y, act_y)
 
 
@@ -262,7 +252,7 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
         key = (mi.UInt64(i) << 32) | (mi.UInt64(lane) << 8)
         row = A.row(i, ok)
         m_lane = None
-        if spread is not None and M > 1:
+        if spread is not None:
             m_lane = candidates_for(row, spread, sl * dr.opaque(mi.UInt32, c_max) + kk, M, res.compact,
                                     row.active)
         y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, m_lane)
