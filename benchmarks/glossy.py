@@ -42,14 +42,15 @@ SETTINGS = {
     "no cones, resample": {"lobes": False},
     "no cones, resample M=32": {"lobes": False, "glossy_candidates": 32},
     "no cones, shared": {"lobes": False, "glossy_samples": 1, "glossy_candidates": 1},
-    "exact cones": {"lobe_candidates": 0},
-    "cone subset 4096": {"lobe_candidates": 4096},
-    "cone subset 2048": {"lobe_candidates": 2048},
-    "cone subset 1024": {"lobe_candidates": 1024},
-    "cone subset 512": {"lobe_candidates": 512},
-    "cone ring 0.5": {"lobe_ring": 0.5},
-    "cone ring 0.25": {"lobe_ring": 0.25},
-    "cone ring 0.125": {"lobe_ring": 0.125},
+    "exact cones": {"lobe_samples": 0},
+    "cone subset 4096": {"lobe_samples": 0, "lobe_candidates": 4096},
+    "cone subset 2048": {"lobe_samples": 0, "lobe_candidates": 2048},
+    "cone subset 1024": {"lobe_samples": 0, "lobe_candidates": 1024},
+    "cone subset 512": {"lobe_samples": 0, "lobe_candidates": 512},
+    "cone ring 0.5": {"lobe_samples": 0, "lobe_ring": 0.5},
+    "cone ring 0.25": {"lobe_samples": 0, "lobe_ring": 0.25},
+    "cone ring 0.125": {"lobe_samples": 0, "lobe_ring": 0.125},
+    **{f"cone samples {k}": {"lobe_samples": k} for k in (32, 64, 128, 256, 512)},
 }
 #: Settings run when --settings is not given.
 DEFAULT_SETTINGS = ("resample (default)", "average K=4", "shared (paper)")

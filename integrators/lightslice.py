@@ -12,7 +12,9 @@ from lightslice_mi.integrators.properties import Prop, parameter_table
 from lightslice_mi.core.budget import CHANNEL_BYTES
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
+from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
+from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES
 from lightslice_mi.lightslice.pipeline import (
     LightSliceResult,
     Settings,
@@ -46,12 +48,15 @@ class LightSliceIntegrator(ManyLightsIntegrator):
              0.0, 1.0, high_open=True),
         Prop("lobes", bool, True, "Sum the VPLs inside near-specular lobes of gather points, and the\n"
              "gather points inside those of VPLs, exactly (see above); false = the paper's pipeline."),
-        Prop("lobe_candidates", int, 0, "Most candidate VPLs a gather point tests against a lobe cone;\n"
-             "a longer list is cut to every q-th candidate, q = length // lobe_candidates, from a\n"
-             "random first one, weighted q (see above); 0 = all, the exact sums.", 0, 1 << 30),
-        Prop("lobe_ring", float, 1.0, "Share of a gather point's lobe-cone VPLs outside the inner half of\n"
-             "the cone's angle that are summed: each by a coin, weighted 1 / lobe_ring (unbiased; see\n"
-             "above); 1 = all, the exact sums.", 0.0, 1.0, low_open=True),
+        Prop("lobe_candidates", int, 0, "With ``lobe_samples = 0``: most candidate VPLs a gather point\n"
+             "tests against a lobe cone; a longer list is cut to every q-th candidate, q = length //\n"
+             "lobe_candidates, from a random first one, weighted q (see above); 0 = all.", 0, 1 << 30),
+        Prop("lobe_ring", float, 1.0, "With ``lobe_samples = 0``: share of a gather point's lobe-cone\n"
+             "VPLs outside the inner half of the cone's angle that are summed: each by a coin, weighted\n"
+             "1 / lobe_ring (unbiased; see above); 1 = all.", 0.0, 1.0, low_open=True),
+        Prop("lobe_samples", int, LOBE_SAMPLES, "Pairs evaluated per gather-point lobe cone, drawn by a\n"
+             "cheap estimate of their values (unbiased; see above); 0 = every pair, the exact sums.",
+             0, 1 << 15),
         Prop("glossy_samples", int, 1, "Shadow rays per cluster of glossy gather points without a lobe\n"
              "cone: independent choices, averaged (see above).", 1, 64),
         Prop("glossy_candidates", int, 8, "Candidates per choice among which a glossy gather point picks\n"
@@ -91,15 +96,18 @@ class LightSliceIntegrator(ManyLightsIntegrator):
 
     Near-specular gather points (``lobes``, :mod:`~lightslice_mi.lightslice.lobes`; not in the paper,
     whose section 5 names glossy materials as LightSlice's limit): where a gather point's BSDF has a
-    narrow lobe, the VPLs inside a cone K_i about its mirror direction are summed exactly and
-    LightSlice estimates the rest of the row (R's rows are masked by their gather point's cone, and a
+    narrow lobe, the VPLs inside a cone K_i about its mirror direction are summed apart and LightSlice
+    estimates the rest of the row (R's rows are masked by their gather point's cone, and a
     representative inside K_i contributes nothing). The same holds transposed for the gather points
-    inside the emission-lobe cone of a glossy VPL. A gather point tests its cone against a list of
-    candidate VPLs; where that list is longer than ``lobe_candidates`` (if set), the cone's sum is
-    estimated from a stratified subset of it, every q-th candidate from a random first one, each pair
-    weighted q (unbiased; faster, noisier on glossy pixels). With ``lobe_ring`` < 1 the VPLs of a cone
-    outside its inner half-angle (the lobe's tail) are each summed with that probability and weighted
-    by its inverse, while those in the inner cone (the lobe's peak) are all summed. Glossy gather points whose
+    inside the emission-lobe cone of a glossy VPL, whose pairs are summed exactly. A gather point tests
+    its cone against a list of candidate VPLs and gives each VPL inside a cheap estimate of its value
+    (intensity, its lobe's profile at the VPL's angle, geometry, no ray); ``lobe_samples`` of them are
+    drawn in proportion to it and traced, each weighted by the inverse of its probability (unbiased;
+    :mod:`~lightslice_mi.lightslice.cone_sampling`), and a cone of at most that many VPLs is summed
+    exactly. With ``lobe_samples = 0`` every pair is traced: the exact sums, which ``lobe_candidates``
+    can thin to a stratified subset of each list, every q-th candidate from a random first one, each
+    pair weighted q, and ``lobe_ring`` < 1 to the VPLs of the cone's inner half-angle (the lobe's
+    peak) and a coin per VPL outside it, weighted by its inverse. Glossy gather points whose
     lobe is too wide for a cone choose, ``glossy_samples`` times per cluster, one VPL among
     ``glossy_candidates`` drawn from the cluster, by their own unshadowed contribution (resampling);
     where a cluster is small, seen from the gather point, against the angle over which its BSDF
@@ -126,6 +134,10 @@ class LightSliceIntegrator(ManyLightsIntegrator):
 
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)
+        if self.lobe_samples > 0 and (self.lobe_candidates > 0 or self.lobe_ring < 1.0):
+            raise LightsliceError(f"{self.plugin_name}: lobe_candidates = {self.lobe_candidates} and "
+                                  f"lobe_ring = {self.lobe_ring} thin the exact cone sums; they need "
+                                  f"lobe_samples = 0 (got {self.lobe_samples})")
         self.last_result: LightSliceResult | None = None
         #: stages 4-5 (:func:`~lightslice_mi.lightslice.pipeline.slice_stages` when None)
         self.slice_runner = None
@@ -149,7 +161,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def settings(self) -> Settings:
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
                         self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
-                        self.lobe_candidates, self.lobe_ring, self.glossy_compact)
+                        self.lobe_candidates, self.lobe_ring, self.glossy_compact, self.lobe_samples)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

@@ -11,14 +11,18 @@ from conftest import load, render
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.io import metrics
 from lightslice_mi.lightslice.lobes import (
-    _decode,
     cone_candidates,
+    cone_groups,
     cone_strata,
     cone_sums,
+    decode_lanes,
+    grouped_cone_sums,
+    grouped_vpl_cone_sums,
     in_cone,
     in_vpl_cone,
     inner_cones,
     lobe_cones,
+    point_groups,
     vpl_cone_candidates,
     vpl_lobe_cones,
 )
@@ -126,6 +130,29 @@ def test_thinned_cone_rings_are_unbiased():
     np.testing.assert_allclose(sums(0.25, 5)[0], sums(0.25, 5)[0], rtol=1e-6, atol=1e-9)  # per seed
 
 
+def test_sampled_cone_sums_are_unbiased():
+    # S draws per cone (cone_sampling): a block of the candidate list by its proxy, then a VPL of the
+    # block by its intensity. The mean over seeds is the exact cone sum within its standard error,
+    # a list of at most S candidates is summed exactly, and a seed gives the same sums twice.
+    A, sid, cones, start, cand = _staircase_cones()
+    gid, gsl = cone_groups(cones, sid, len(start) - 1)
+
+    def sums(samples: int, seed: int = 0) -> tuple[np.ndarray, int]:
+        out = dr.zeros(mi.Spectrum, A.m)
+        rays = grouped_cone_sums(A, cones, gid, gsl, start, cand, out, seed=seed, samples=samples)
+        return np.asarray(out).sum(axis=0), rays
+
+    exact, all_pairs = sums(0)
+    gids = np.nonzero(np.asarray(cones.cos) < 1.5)[0]
+    longest = int(np.diff(start).max())
+    np.testing.assert_allclose(sums(longest)[0], exact, rtol=1e-5, atol=1e-9)
+    samples = 16
+    draws = [sums(samples, seed) for seed in range(32)]
+    assert max(p for _, p in draws) < 0.5 * all_pairs
+    _assert_unbiased(draws, exact, gids)
+    np.testing.assert_allclose(draws[5][0], sums(samples, 5)[0], rtol=1e-6, atol=1e-9)
+
+
 def test_vpl_lobe_split_is_exact():
     # The transposed split: gather points inside a glossy VPL's emission cone, pairs already in a
     # gather point's cone counted once.
@@ -142,7 +169,15 @@ def test_vpl_lobe_split_is_exact():
         return hit & ~in_cone(A, cones, i, j, hit)
 
     gids = np.nonzero(sid < r)[0]
-    pairs = cone_sums(A, vc, sid, v_start, v_cand, lobe, pred=only_vc, gids=gids)
+    # the per-group lists (each group of gather points against the VPLs whose cone can reach it)
+    # give the same pairs as the per-slice ones
+    vpl_part = dr.zeros(mi.Spectrum, A.m)
+    pairs = cone_sums(A, vc, sid, v_start, v_cand, vpl_part, pred=only_vc, gids=gids)
+    v_gid, v_gsl = point_groups(sid < r, sid)
+    grouped = dr.zeros(mi.Spectrum, A.m)
+    assert grouped_vpl_cone_sums(A, vc, v_gid, v_gsl, v_start, v_cand, grouped, only_vc) == pairs
+    np.testing.assert_allclose(np.asarray(grouped), np.asarray(vpl_part), rtol=1e-5, atol=1e-9)
+    lobe += vpl_part
     n = A.n
 
     def outside(i, k):
@@ -219,4 +254,4 @@ def test_cone_lane_decode_matches_a_search():
         for l0 in range(0, total, chunk):
             width = min(chunk, total - l0)
             expected = np.searchsorted(off[1:], np.arange(l0, l0 + width), side="right")
-            assert (np.asarray(_decode(off, l0, width)) == expected).all()
+            assert (np.asarray(decode_lanes(off, l0, width)) == expected).all()

@@ -91,19 +91,25 @@ class LobeCones:
     axis: mi.Vector3f
     cos: mi.Float
     count: int
+    #: the lobe's radial profile: its excess over ``smooth`` at the mirror direction and at each of
+    #: ``LOBE_ANGLES`` (the largest of the ring's four probes), for sampling the cone
+    #: (:mod:`~lightslice_mi.lightslice.cone_sampling`)
+    profile: tuple[mi.Float, ...] = ()
+    smooth: mi.Float | None = None
 
 
 def lobe_cones(gp: GatherPoints) -> LobeCones:
     """Probe each gather point's BSDF for a near-specular lobe around its mirror direction."""
-    axis, cos_c = _probe(gp.si, gp.bsdf, gp.valid & ~gp.lambert, mi.BSDFContext())
-    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
+    axis, cos_c, profile, smooth = _probe(gp.si, gp.bsdf, gp.valid & ~gp.lambert, mi.BSDFContext())
+    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]), profile=profile,
+                     smooth=smooth)
 
 
 def vpl_lobe_cones(A: TransportMatrix) -> LobeCones:
     """The same probe for INDIRECT VPLs (importance mode): the cone of a glossy VPL's emission lobe."""
     vp = A.vpls
     active = (vp.kind == VPLKind.INDIRECT) & ~vp.lambert
-    axis, cos_c = _probe(vp.si, vp.bsdf, active, mi.BSDFContext(mi.TransportMode.Importance))
+    axis, cos_c, _, _ = _probe(vp.si, vp.bsdf, active, mi.BSDFContext(mi.TransportMode.Importance))
     return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
 
 
@@ -142,21 +148,23 @@ def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | 
 
 
 def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
-           ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float]:
+           ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float, tuple[mi.Float, ...], mi.Float]:
     f, ring, peak, smooth = probe_lobe(si, bsdf, active, ctx)
     excess = peak - smooth
+    profile = [dr.maximum(excess, 0.0)]
     narrow = active & (excess > PEAK_GAIN * smooth) & (excess > 0.0)
     cos_c = mi.Float(NO_CONE)
     found = mi.Bool(False)
     for a in LOBE_ANGLES:
         p1, p2, p3, p4 = (f(d) for d in ring(a))
         g = dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4)) - smooth
+        profile.append(dr.maximum(g, 0.0))
         inside = narrow & ~found & (g <= dr.maximum(LOBE_TAIL * smooth, 1e-3 * excess))
         cos_c = dr.select(inside, float(np.cos(a)), cos_c)
         found |= inside
     axis = si.to_world(mirror(si))
-    dr.eval(axis, cos_c)
-    return axis, cos_c
+    dr.eval(axis, cos_c, profile, smooth)
+    return axis, cos_c, tuple(profile), smooth
 
 
 def cone_cosine(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
@@ -222,7 +230,13 @@ def cone_groups(cones: LobeCones, slice_id: np.ndarray, num_slices: int,
     """Groups of at most ``size`` cone gather points of one slice, consecutive in index order (nearby
     pixels, so their cones are alike): ``(group_id, group_slice)``, group_id = group count for the
     gather points without a cone or slice."""
-    has = (np.asarray(cones.cos) < 1.5) & (slice_id < num_slices)
+    return point_groups((np.asarray(cones.cos) < 1.5) & (slice_id < num_slices), slice_id, size)
+
+
+def point_groups(has: np.ndarray, slice_id: np.ndarray,
+                 size: int = CONE_GROUP) -> tuple[np.ndarray, np.ndarray]:
+    """Groups of at most ``size`` of the gather points ``has`` of one slice, consecutive in index order:
+    ``(group_id, group_slice)``, group_id = group count for the other gather points."""
     gids = np.nonzero(has)[0]
     sid = slice_id[gids].astype(np.int64)
     order = np.argsort(sid, kind="stable")
@@ -281,6 +295,40 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
         return g_start, np.zeros(0, np.uint32)
     g_all = np.concatenate(hits_g)
     g_start[1:] = np.cumsum(np.bincount(g_all, minlength=count))
+    return g_start, np.concatenate(hits_j)
+
+
+def vpl_group_candidates(A: TransportMatrix, vc: LobeCones, spheres: tuple, group_slice: np.ndarray,
+                         start: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per group of gather points (``spheres``: the (centre, rho) of its points; ``group_slice``: its
+    slice), the slice's VPL-cone candidates (:func:`vpl_cone_candidates`) whose cone can reach the
+    group's sphere: angle(c - y_j, r_j) <= theta_j + asin(rho / |c - y_j|) (or |c - y_j| <= rho).
+    Returns a CSR like :func:`cone_candidates`'s."""
+    count = len(group_slice)
+    g_start = np.zeros(count + 1, np.int64)
+    if count == 0 or len(cand) == 0:
+        return g_start, np.zeros(0, np.uint32)
+    centre, rho = spheres
+    c_d = mi.Point3f(*(centre[:, k].astype(np.float32) for k in range(3)))
+    rho_d = mi.Float((rho * (1 + 1e-5) + 1e-6).astype(np.float32))
+    vp = A.vpls
+
+    def may_reach(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+        rho_g = dr.gather(mi.Float, rho_d, g)
+        d = dr.gather(mi.Point3f, c_d, g) - dr.gather(mi.Point3f, vp.p, j)
+        dist = dr.norm(d)
+        cosang = dr.dot(d, dr.gather(mi.Vector3f, vc.axis, j)) / dr.maximum(dist, 1e-30)
+        theta = dr.acos(dr.clip(dr.gather(mi.Float, vc.cos, j), -1.0, 1.0))
+        spread = dr.asin(dr.clip(rho_g / dr.maximum(dist, 1e-30), 0.0, 1.0))
+        return (dr.acos(dr.clip(cosang, -1.0, 1.0)) <= theta + spread + 1e-3) | (dist <= rho_g)
+
+    hits_g, hits_j = [], []
+    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, may_reach):
+        hits_g.append(np.asarray(g, np.int64))
+        hits_j.append(np.asarray(j, np.uint32))
+    if not hits_g:
+        return g_start, np.zeros(0, np.uint32)
+    g_start[1:] = np.cumsum(np.bincount(np.concatenate(hits_g), minlength=count))
     return g_start, np.concatenate(hits_j)
 
 
@@ -350,14 +398,16 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
 
 
 def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gslice: np.ndarray,
-               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None
-               ) -> Iterator[tuple[mi.UInt32, mi.UInt32, mi.UInt32]]:
+               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None,
+               weigh=None) -> Iterator[tuple[mi.UInt32, ...]]:
     """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
 
     Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
     candidates of its slice in lanes of at most ``CHUNK``; hits are compressed. With ``strata``
     (``(stride, first)`` per gather point, :func:`cone_strata`) gather point g is tested only against
-    its candidates first[g], first[g] + stride[g], ...
+    its candidates first[g], first[g] + stride[g], ... With ``weigh(i, j)`` (a Float, computed in the
+    test's kernel) the chunks are ``(g, i, j, weigh(i, j))`` and end at gather-point boundaries, so
+    that a gather point's pairs come in one chunk (unless it alone has more than ``CHUNK`` tests).
     """
     if len(gids) == 0 or len(cand) == 0:
         return
@@ -379,10 +429,9 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
         off_d = mi.UInt32(local.astype(np.uint32))
         gid_d = mi.UInt32(gids[g0:g1].astype(np.uint32))
         cstart_d = mi.UInt32(start[gslice[g0:g1]].astype(np.uint32))
-        for l0 in range(0, total, CHUNK):
-            width = min(CHUNK, total - l0)
+        for l0, width in lane_chunks(local, total, weigh is not None):
             lane = dr.arange(mi.UInt32, width) + dr.opaque(mi.UInt32, l0)
-            g = _decode(local, l0, width)
+            g = decode_lanes(local, l0, width)
             c = lane - dr.gather(mi.UInt32, off_d, g)
             if strata is not None:
                 gg = g + dr.opaque(mi.UInt32, g0)
@@ -390,17 +439,32 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
             j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
             i = dr.gather(mi.UInt32, gid_d, g)
             hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
-            dr.schedule(hit, g, i, j)
+            extra = [] if weigh is None else [weigh(i, j)]
+            dr.schedule(hit, g, i, j, extra)
             idx = dr.compress(hit)
             if dr.width(idx) == 0:
                 continue
             g, i, j = (dr.gather(mi.UInt32, v, idx) for v in (g, i, j))
+            extra = [dr.gather(mi.Float, v, idx) for v in extra]
             g = g + dr.opaque(mi.UInt32, g0)
-            dr.eval(g, i, j)
-            yield g, i, j
+            dr.eval(g, i, j, extra)
+            yield (g, i, j, *extra)
 
 
-def _decode(off: np.ndarray, l0: int, width: int) -> mi.UInt32:
+def lane_chunks(off: np.ndarray, total: int, aligned: bool) -> Iterator[tuple[int, int]]:
+    """(first lane, width) of the test chunks over ``total`` lanes; ``aligned``: ending at the
+    gather points' boundaries ``off`` where a chunk of at most ``CHUNK`` lanes can."""
+    l0 = 0
+    while l0 < total:
+        end = min(total, l0 + CHUNK)
+        if aligned and end < total:
+            b = int(off[np.searchsorted(off, end, side="right") - 1])
+            end = b if b > l0 else end
+        yield l0, end - l0
+        l0 = end
+
+
+def decode_lanes(off: np.ndarray, l0: int, width: int) -> mi.UInt32:
     """The gather point g (off[g] <= lane < off[g + 1]) of lanes l0 .. l0 + width - 1: a prefix sum of
     the offsets that fall inside the chunk, cheaper than a binary search per lane."""
     first = int(np.searchsorted(off, l0, side="right")) - 1
@@ -428,34 +492,74 @@ def cone_strata(ncand: np.ndarray, gids: np.ndarray, budget: int, seed: int,
 
 def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
                       start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes",
-                      budget: int = 0, seed: int = 0, ring: float = 1.0) -> int:
+                      budget: int = 0, seed: int = 0, ring: float = 1.0, samples: int = 0) -> int:
     """:func:`cone_sums` over the groups of :func:`cone_groups`, with each group's candidates from
-    :func:`group_candidates`, in batches of groups of at most ``GROUP_LIST_TESTS`` group tests, so
-    the lists held at once stay bounded whatever the image size; returns the pair count."""
+    :func:`group_candidates`, in batches of groups (:func:`group_batches`), so the lists held at
+    once stay bounded whatever the image size; returns the pair count. ``samples`` > 0 estimates
+    each cone's sum from that many draws instead (:mod:`~lightslice_mi.lightslice.cone_sampling`)."""
     count = len(group_slice)
     if count == 0 or len(cand) == 0:
         return 0
     has = group_id < count
     bounds = _cone_bounds(A, cones, has, group_id[has], count)
-    # the cone gather points by group (index order within a group), so a batch is a range of them
+    pairs = 0
+    for b0, b1, gids, local in group_batches(group_id, group_slice, start):
+        g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), group_slice[b0:b1],
+                                           start, cand)
+        if samples > 0:
+            from lightslice_mi.lightslice import cone_sampling  # it builds on this module
+
+            pairs += cone_sampling.sample_cones(A, cones, local, g_start, g_cand, gids, out, samples, seed,
+                                                stage)
+        else:
+            pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids, budget=budget,
+                               seed=seed, ring=ring)
+        del g_start, g_cand
+    return pairs
+
+
+def grouped_vpl_cone_sums(A: TransportMatrix, vc: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
+                          start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, pred,
+                          stage: str = "vpl_lobes", budget: int = 0, seed: int = 0) -> int:
+    """The pairs inside VPL cones (``pred``, as in :func:`cone_sums`) summed over the groups of
+    :func:`point_groups`, each group tested against the VPLs whose cone can reach it
+    (:func:`vpl_group_candidates`); returns the pair count."""
+    count = len(group_slice)
+    if count == 0 or len(cand) == 0:
+        return 0
+    has = group_id < count
+    spheres = _spheres(np.asarray(A.gp.si.p, np.float64).T[has], group_id[has], count)
+    pairs = 0
+    for b0, b1, gids, local in group_batches(group_id, group_slice, start):
+        g_start, g_cand = vpl_group_candidates(A, vc, tuple(v[b0:b1] for v in spheres), group_slice[b0:b1],
+                                               start, cand)
+        pairs += cone_sums(A, vc, local, g_start, g_cand, out, stage, pred=pred, gids=gids, budget=budget,
+                           seed=seed, salt=1)
+        del g_start, g_cand
+    return pairs
+
+
+def group_batches(group_id: np.ndarray, group_slice: np.ndarray, start: np.ndarray
+                  ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Batches ``(b0, b1, gids, local)`` of consecutive groups of at most ``GROUP_LIST_TESTS`` group x
+    slice-candidate tests: the groups b0 .. b1 - 1, their gather points (index order) and every
+    gather point's group within the batch (b1 - b0 outside it)."""
+    count = len(group_slice)
+    has = group_id < count
+    # the gather points by group (index order within a group), so a batch is a range of them
     members = np.nonzero(has)[0]
     members = members[np.argsort(group_id[members], kind="stable")]
     first = np.searchsorted(group_id[members], np.arange(count + 1))
     tests = np.concatenate([[0], np.cumsum(start[group_slice + 1] - start[group_slice])])
-    pairs, b0 = 0, 0
+    b0 = 0
     while b0 < count:
         b1 = int(np.searchsorted(tests, tests[b0] + GROUP_LIST_TESTS, side="right")) - 1
         b1 = min(count, max(b1, b0 + 1))
-        g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), group_slice[b0:b1],
-                                           start, cand)
         gids = np.sort(members[first[b0]:first[b1]])
         local = np.full(len(group_id), b1 - b0, np.int64)
         local[gids] = group_id[gids] - b0
-        pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids, budget=budget, seed=seed,
-                           ring=ring)
-        del g_start, g_cand
+        yield b0, b1, gids, local
         b0 = b1
-    return pairs
 
 
 def inner_cones(cones: LobeCones, fraction: float = RING_INNER) -> LobeCones:
@@ -470,7 +574,7 @@ def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start:
               budget: int = 0, seed: int = 0, salt: int = 0, ring: float = 1.0) -> int:
     """Add sum_{j in K_i} A(i, j) to ``out[i]`` for every gather point with a cone, exactly or, where
     a gather point has more than ``budget`` candidates, from a stratified subset of them
-    (:func:`cone_strata`); returns the pair count.
+    (:func:`cone_strata`); returns the pair count (the shadow rays).
 
     ``ring`` < 1 thins the outer ring of each cone: a VPL of K_i outside its inner cone
     (:func:`inner_cones`, where the lobe's peak is) is kept with probability ``ring`` by a coin per

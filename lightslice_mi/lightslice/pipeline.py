@@ -24,17 +24,19 @@ from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.kernel import PairFn, TransportMatrix, coherent_order
 from lightslice_mi.core.stats import timed
 from lightslice_mi.lightslice.clustering import column_norms, initial_clusters
+from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES
 from lightslice_mi.lightslice.lobes import (
     LobeCones,
     cone_candidates,
     cone_groups,
-    cone_sums,
     glossy_without_cone,
     grouped_cone_sums,
+    grouped_vpl_cone_sums,
     in_cone,
     in_vpl_cone,
     lobe_cones,
     mask_rows,
+    point_groups,
     vpl_cone_candidates,
     vpl_lobe_cones,
 )
@@ -88,12 +90,17 @@ class LobeSplit:
     group_slice: np.ndarray | None = None
     v_start: np.ndarray | None = None
     v_cand: np.ndarray | None = None
+    v_group_id: np.ndarray | None = None  # per gather point: its group for the VPL cones' lists
+    v_group_slice: np.ndarray | None = None
     masked: int = 0
     #: most candidates a gather point tests per list, beyond which it tests a stratified subset
     #: (:func:`~lightslice_mi.lightslice.lobes.cone_strata`; 0 = all: the exact sums)
     budget: int = 0
     #: keep probability of the pairs in the outer ring of a gather point's cone (1: all)
     ring: float = 1.0
+    #: pairs evaluated per gather-point cone, drawn by their estimated value
+    #: (:mod:`~lightslice_mi.lightslice.cone_sampling`; 0 = all: the exact sums)
+    samples: int = 0
 
     def in_vpl_cone(self, A: TransportMatrix):
         vc = self.vpl_cones
@@ -150,7 +157,8 @@ def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: 
     return Reduced(A.rows_tensor(reps, stage="slice_sampling", mono=mono), reps)
 
 
-def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float = 1.0) -> LobeSplit | None:
+def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float = 1.0,
+               samples: int = 0) -> LobeSplit | None:
     """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`) of gather points and of VPLs, with
     each slice's candidate VPLs (a slice's lists depend on its own gather points only); None where the
     scene has no such lobes."""
@@ -160,20 +168,22 @@ def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float 
     if cones is None and vc is None:
         return None
     r = slices.count
-    split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64), budget=budget, ring=ring)
+    split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64), budget=budget, ring=ring,
+                      samples=samples)
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
         split.group_id, split.group_slice = cone_groups(cones, split.slice_ids, r)
     if vc is not None:
         split.v_start, split.v_cand = vpl_cone_candidates(A, vc, split.slice_ids, r)
+        split.v_group_id, split.v_group_slice = point_groups(split.slice_ids < r, split.slice_ids)
     return split
 
 
-def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced,
-                budget: int = 0, ring: float = 1.0) -> tuple[Reduced, LobeSplit | None]:
+def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced, budget: int = 0, ring: float = 1.0,
+                samples: int = 0) -> tuple[Reduced, LobeSplit | None]:
     """:func:`lobe_lists`, and R without the VPLs in each row's gather-point cone or whose VPL cone
     holds it."""
-    split = lobe_lists(A, slices, budget, ring)
+    split = lobe_lists(A, slices, budget, ring, samples)
     if split is None:
         return reduced, None
     reps_np = np.asarray(reduced.reps).astype(np.int64)
@@ -273,17 +283,16 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
         with timed(times, "lobes"):
             lobe_pairs = grouped_cone_sums(A, cones, lobes.group_id, lobes.group_slice, lobes.c_start,
                                            lobes.cand, estimate, budget=lobes.budget, seed=seed,
-                                           ring=lobes.ring)
+                                           ring=lobes.ring, samples=lobes.samples)
     if in_vc is not None:
         def only_vc(i, j):
             hit = in_vc(i, j)
             return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
 
-        all_g = np.nonzero(lobes.slice_ids < slices.count)[0]
         with timed(times, "vpl_lobes"):
-            lobe_pairs += cone_sums(A, lobes.vpl_cones, lobes.slice_ids, lobes.v_start, lobes.v_cand,
-                                    estimate, stage="vpl_lobes", pred=only_vc, gids=all_g,
-                                    budget=lobes.budget, seed=seed, salt=1)
+            lobe_pairs += grouped_vpl_cone_sums(A, lobes.vpl_cones, lobes.v_group_id, lobes.v_group_slice,
+                                                lobes.v_start, lobes.v_cand, estimate, only_vc,
+                                                budget=lobes.budget, seed=seed)
     if res.active and c_max > 0:
         # the resampled gather points have no cone of their own (glossy_without_cone); a chosen VPL
         # whose cone holds the gather point is dropped after the choice, the pair being summed above
@@ -309,6 +318,7 @@ class Settings:
     lobe_candidates: int = 0
     lobe_ring: float = 1.0
     glossy_compact: float = COMPACT
+    lobe_samples: int = LOBE_SAMPLES
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
@@ -354,7 +364,8 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
     lobes = None
     with timed(times, "lobe_setup", A.progress):
         if settings.lobes:
-            reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates, settings.lobe_ring)
+            reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates, settings.lobe_ring,
+                                         settings.lobe_samples)
     with timed(times, "initial_clustering", A.progress):
         initial = cluster_columns(reduced.R, int(round(settings.initial_fraction * settings.columns)), seed)
     # glossy gather points without a lobe cone resample K choices of M candidates per cluster
@@ -433,7 +444,7 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     lobes = None
     with timed(times, "lobe_setup"):
         if settings.lobes:
-            lobes = lobe_lists(A, slices, settings.lobe_candidates, settings.lobe_ring)
+            lobes = lobe_lists(A, slices, settings.lobe_candidates, settings.lobe_ring, settings.lobe_samples)
     glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
     res = settings.resampling(glossy)  # decided on the whole frame's gather points, as stage 3 does
     glossy = glossy[local[glossy] != INVALID_SLICE]
