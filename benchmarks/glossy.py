@@ -8,8 +8,8 @@ Per scene and setting: time per stage, the glossy stages' share, shadow rays and
 gather point, the error against the exact sums on a pixel subset (all its pixels, the glossy ones and
 the diffuse ones), and on 16x16 crops of the most glossy regions the ratio of the crop's mean to a
 ``vpl`` render of the same crop at ``--crop-spp``. Results: ``benchmarks/results/glossy.md`` / ``.json``.
-Each (scene, setting) record is kept in ``benchmarks/results/.glossy_cache.json`` while the run lasts,
-so an interrupted run resumes where it stopped.
+Each (scene, setting) record is kept in ``benchmarks/results/.glossy_cache.json``, keyed by the
+package's sources, so an interrupted run resumes where it stopped and a changed one renders again.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from benchmarks.common import RESULTS, md_table, shared_scenes, write_results
 from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.gather import splat
 from lightslice_mi.core.reference import choose_pixels, subset_errors, subset_reference, tile_size
+from lightslice_mi.distributed.spec import source_hash
 from lightslice_mi.io import crops
 from lightslice_mi.progress import set_quiet
 
@@ -90,10 +91,11 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
     ref = mask = None
     rows = []
     settings = {k: SETTINGS[k] for k in args.settings}
+    sources = source_hash()  # a record is reused only from the same sources
     small = mi.load_file(str(shared_scenes() / rel), resx=max(w // 8, 16), resy=max(h // 8, 9),
                          spp=args.spp, max_depth=8)
     for name, props in settings.items():
-        key = f"{rel}|{w}x{h}|{args.spp}|{args.vpls}|{args.pixels}|{name}"
+        key = f"{rel}|{w}x{h}|{args.spp}|{args.vpls}|{args.pixels}|{name}|{sources}"
         if key in cache:
             rows.append(cache[key])
             print(f"{rel} {name}: cached", flush=True)
@@ -141,7 +143,7 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
         del integ, img
         release_memory()
     # crops: vpl at crop_spp on the glossy windows, against each setting's full-frame crop means
-    ckey = f"{rel}|{w}x{h}|{args.vpls}|crops|{args.crop_spp}"
+    ckey = f"{rel}|{w}x{h}|{args.vpls}|crops|{args.crop_spp}|{sources}"
     if args.crop_spp > 0 and rows:
         if ckey not in cache:
             out = {}
@@ -182,10 +184,13 @@ def main(argv: list[str] | None = None) -> None:
     for rel in args.scenes:
         run_scene(rel, args, cache)
     cache_path.write_text(json.dumps(cache, default=str))
-    # every record of these scenes at this size, also those of settings an earlier run measured
+    # every record of these scenes at this size from these sources, also those of settings an earlier
+    # run measured
     w, h = args.resolution
     tag = f"|{w}x{h}|{args.spp}|{args.vpls}|{args.pixels}|"
-    rows = [v for k, v in cache.items() if tag in k and k.split("|")[0] in args.scenes]
+    sources = source_hash()
+    rows = [v for k, v in cache.items()
+            if tag in k and k.endswith(f"|{sources}") and k.split("|")[0] in args.scenes]
     for r in rows:
         r["error %"] = 100 * r["error"]
         r["glossy %"] = 100 * r["error_glossy"]
