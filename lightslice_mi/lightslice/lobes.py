@@ -1,4 +1,4 @@
-"""Stage 4b: near-specular lobes of gather points, summed exactly.
+"""Stage 4b: near-specular lobes of gather points, summed apart from the slices' estimate.
 
 LightSlice shares each cluster's representatives between all gather points of a slice, which works
 when a slice's rows are alike (paper, section 5: it is a limitation on glossy materials). Near a
@@ -9,7 +9,8 @@ mirror direction r_i:
 
     I(i) = sum_{j in K_i} A(i, j)  +  sum_{j not in K_i} A(i, j)
 
-The first sum is evaluated exactly (one shadow ray per VPL in the cone); the second is LightSlice's
+The first sum is evaluated exactly (one shadow ray per VPL in the cone) or from draws among the
+cone's pairs (:mod:`~lightslice_mi.lightslice.cone_sampling`, the default); the second is LightSlice's
 estimate of the masked matrix A(i, j) [j not in K_i], whose rows are smooth again: the reduced matrix R
 is masked the same way (so the peaks of the sampled rows no longer steer clustering and the local
 norms), and a representative inside K_i contributes nothing. Both parts are unbiased, so the sum is.

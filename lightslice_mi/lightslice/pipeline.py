@@ -78,8 +78,8 @@ class GlobalClusters:
 @dataclass
 class LobeSplit:
     """Near-specular cones of gather points (``cones``) and of VPLs (``vpl_cones``), with the candidate
-    lists per slice; the pairs inside them are summed exactly, and masked out of R and of the
-    reconstruction."""
+    lists per slice; the pairs inside them are summed apart (gather-point cones from draws where
+    ``samples`` > 0), and masked out of R and of the reconstruction."""
 
     cones: LobeCones | None
     vpl_cones: LobeCones | None
@@ -247,7 +247,7 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
         w = dr.gather(mi.Float, rep_w, slot, ok)
         j = dr.gather(mi.UInt32, rep_col, slot, ok)
         if cones is not None:
-            # the lobe part sum_{j in K_i} A(i, j) is summed exactly below
+            # the lobe part sum_{j in K_i} A(i, j) is summed (or sampled) below
             ok &= ~in_cone(A, cones, i, j, ok)
         if in_vc is not None:
             ok &= ~in_vc(i, j, ok)
@@ -344,7 +344,7 @@ class GlobalStages:
 @dataclass
 class SliceEstimate:
     """Stages 4-5 on some slices: the estimate of their gather points' row sums, the clusters with a
-    representative per slice, the neighbour count k, the lobe pairs summed exactly, the refinement's
+    representative per slice, the neighbour count k, the lobe pairs traced, the refinement's
     counters, and the clusters themselves (pictures; None where the slices ran elsewhere)."""
 
     estimate: mi.Spectrum
