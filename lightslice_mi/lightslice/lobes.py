@@ -119,18 +119,17 @@ def mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
     return mi.Vector3f(-si.wi.x, -si.wi.y, si.wi.z)
 
 
-#: f(d) of :func:`probe_lobe`, and its ``ring(a)``.
-BSDFProbe = Callable[[mi.Vector3f], mi.Float]
-Rings = Callable[[float], list[mi.Vector3f]]
+#: ``ring_peak(a)`` of :func:`probe_lobe`.
+RingPeak = Callable[[float], mi.Float]
 
 
 def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | bool,
-               ctx: mi.BSDFContext) -> tuple[BSDFProbe, Rings, mi.Float, mi.Float]:
-    """The probe both cones and lobe widths start from: ``(f, ring, peak, smooth)``, with f(d) the
-    luminance of the BSDF towards local direction d, ``ring(a)`` four local directions at angle a
-    from the mirror direction r_i (the first pair along the horizontal tangent t1, so that they
-    stay above the surface), the peak f(r_i) and the smooth (diffuse) level: the least of f at the
-    normal and at ``SMOOTH_ANGLE`` from r_i along t1."""
+               ctx: mi.BSDFContext) -> tuple[RingPeak, mi.Float, mi.Float]:
+    """The probe both cones and lobe widths start from: ``(ring_peak, peak, smooth)``. With f(d) the
+    luminance of the BSDF towards local direction d, ``ring_peak(a)`` is the largest f on four
+    directions at angle a from the mirror direction r_i (the first pair along the horizontal tangent
+    t1, so that they stay above the surface), ``peak`` is f(r_i) and ``smooth`` the smooth
+    (diffuse) level: the least of f at the normal and at ``SMOOTH_ANGLE`` from r_i along t1."""
     r = mirror(si)
     up = mi.Vector3f(0.0, 0.0, 1.0)
     c = dr.cross(r, up)
@@ -144,21 +143,24 @@ def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | 
         ca, sa = np.cos(a), np.sin(a)
         return [r * ca + t * (s * sa) for t in (t1, t2) for s in (1.0, -1.0)]
 
+    def ring_peak(a: float) -> mi.Float:
+        p1, p2, p3, p4 = (f(d) for d in ring(a))
+        return dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4))
+
     s1, s2 = (f(d) for d in ring(SMOOTH_ANGLE)[:2])
-    return f, ring, f(r), dr.minimum(f(up), dr.minimum(s1, s2))
+    return ring_peak, f(r), dr.minimum(f(up), dr.minimum(s1, s2))
 
 
 def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
            ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float, tuple[mi.Float, ...], mi.Float]:
-    f, ring, peak, smooth = probe_lobe(si, bsdf, active, ctx)
+    ring_peak, peak, smooth = probe_lobe(si, bsdf, active, ctx)
     excess = peak - smooth
     profile = [dr.maximum(excess, 0.0)]
     narrow = active & (excess > PEAK_GAIN * smooth) & (excess > 0.0)
     cos_c = mi.Float(NO_CONE)
     found = mi.Bool(False)
     for a in LOBE_ANGLES:
-        p1, p2, p3, p4 = (f(d) for d in ring(a))
-        g = dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4)) - smooth
+        g = ring_peak(a) - smooth
         profile.append(dr.maximum(g, 0.0))
         inside = narrow & ~found & (g <= dr.maximum(LOBE_TAIL * smooth, 1e-3 * excess))
         cos_c = dr.select(inside, float(np.cos(a)), cos_c)
@@ -264,9 +266,8 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
     of the group's cones, by the same bound on the group's cones: a second, tighter filter, so that
     each gather point is tested against fewer VPLs. Returns a CSR like :func:`cone_candidates`'s."""
     count = len(group_slice)
-    g_start = np.zeros(count + 1, np.int64)
     if count == 0 or len(cand) == 0:
-        return g_start, np.zeros(0, np.uint32)
+        return np.zeros(count + 1, np.int64), np.zeros(0, np.uint32)
     centre, rho, a, beta, theta = bounds
     c_d = mi.Point3f(*(centre[:, k].astype(np.float32) for k in range(3)))
     a_d = mi.Vector3f(*(a[:, k].astype(np.float32) for k in range(3)))
@@ -287,15 +288,22 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
         bound = lim + spread
         return (dr.acos(dr.clip(cosang, -1.0, 1.0)) <= bound) | (bound >= np.pi) | (~is_dir & (dist <= rho_g))
 
+    return filter_lists(A, group_slice, start, cand, may_hit)
+
+
+def filter_lists(A: TransportMatrix, group_slice: np.ndarray, start: np.ndarray, cand: np.ndarray,
+                 keep) -> tuple[np.ndarray, np.ndarray]:
+    """Per group g, the candidates j of its slice ``group_slice[g]`` (the CSR ``start``, ``cand``)
+    with ``keep(g, j)``, as a CSR over the groups in the candidates' order."""
+    count = len(group_slice)
+    g_start = np.zeros(count + 1, np.int64)
     hits_g, hits_j = [], []
-    groups = np.arange(count, dtype=np.int64)
-    for g, _, j in cone_pairs(A, None, groups, group_slice, start, cand, may_hit):
+    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep):
         hits_g.append(np.asarray(g, np.int64))
         hits_j.append(np.asarray(j, np.uint32))
     if not hits_g:
         return g_start, np.zeros(0, np.uint32)
-    g_all = np.concatenate(hits_g)
-    g_start[1:] = np.cumsum(np.bincount(g_all, minlength=count))
+    g_start[1:] = np.cumsum(np.bincount(np.concatenate(hits_g), minlength=count))
     return g_start, np.concatenate(hits_j)
 
 
@@ -306,9 +314,8 @@ def vpl_group_candidates(A: TransportMatrix, vc: LobeCones, spheres: tuple, grou
     group's sphere: angle(c - y_j, r_j) <= theta_j + asin(rho / |c - y_j|) (or |c - y_j| <= rho).
     Returns a CSR like :func:`cone_candidates`'s."""
     count = len(group_slice)
-    g_start = np.zeros(count + 1, np.int64)
     if count == 0 or len(cand) == 0:
-        return g_start, np.zeros(0, np.uint32)
+        return np.zeros(count + 1, np.int64), np.zeros(0, np.uint32)
     centre, rho = spheres
     c_d = mi.Point3f(*(centre[:, k].astype(np.float32) for k in range(3)))
     rho_d = mi.Float((rho * (1 + 1e-5) + 1e-6).astype(np.float32))
@@ -323,14 +330,7 @@ def vpl_group_candidates(A: TransportMatrix, vc: LobeCones, spheres: tuple, grou
         spread = dr.asin(dr.clip(rho_g / dr.maximum(dist, 1e-30), 0.0, 1.0))
         return (dr.acos(dr.clip(cosang, -1.0, 1.0)) <= theta + spread + 1e-3) | (dist <= rho_g)
 
-    hits_g, hits_j = [], []
-    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, may_reach):
-        hits_g.append(np.asarray(g, np.int64))
-        hits_j.append(np.asarray(j, np.uint32))
-    if not hits_g:
-        return g_start, np.zeros(0, np.uint32)
-    g_start[1:] = np.cumsum(np.bincount(np.concatenate(hits_g), minlength=count))
-    return g_start, np.concatenate(hits_j)
+    return filter_lists(A, group_slice, start, cand, may_reach)
 
 
 def vpl_cone_candidates(A: TransportMatrix, vc: LobeCones, slice_id: np.ndarray,
@@ -503,13 +503,13 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
         return 0
     has = group_id < count
     bounds = _cone_bounds(A, cones, has, group_id[has], count)
+    if samples > 0:
+        from lightslice_mi.lightslice import cone_sampling  # it builds on this module
     pairs = 0
     for b0, b1, gids, local in group_batches(group_id, group_slice, start):
         g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), group_slice[b0:b1],
                                            start, cand)
         if samples > 0:
-            from lightslice_mi.lightslice import cone_sampling  # it builds on this module
-
             pairs += cone_sampling.sample_cones(A, cones, local, g_start, g_cand, gids, out, samples, seed,
                                                 stage)
         else:

@@ -151,14 +151,12 @@ def lobe_widths(gp: GatherPoints, gids: np.ndarray) -> mi.Float:
     idx = mi.UInt32(gids.astype(np.uint32))
     si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
     bsdf = dr.gather(mi.BSDFPtr, gp.bsdf, idx)
-    f, ring, peak, smooth = probe_lobe(si, bsdf, True, mi.BSDFContext())
+    ring_peak, peak, smooth = probe_lobe(si, bsdf, True, mi.BSDFContext())
     half = smooth + 0.5 * (peak - smooth)
     width = mi.Float(SMOOTH_WIDTH)
     found = ~(peak > 2.0 * smooth)
     for a in WIDTH_ANGLES:
-        p1, p2, p3, p4 = (f(d) for d in ring(a))
-        g = dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4))
-        fall = ~found & (g <= half)
+        fall = ~found & (ring_peak(a) <= half)
         width = dr.select(fall, a, width)
         found |= fall
     dr.scatter(out, width, idx)
