@@ -35,3 +35,21 @@ def test_default_crops_fit_and_bad_crops_are_refused():
     scene = load("cbox/cbox.xml", 32, 32, 1)
     with pytest.raises(LightsliceError, match="does not fit"):
         crops.render_crop(scene, crops.Crop(20, 20, 16, 16), mi.load_dict({"type": "path"}), 4)
+
+
+def test_a_crop_window_keeps_the_frames_vpls():
+    """The VPLs, the camera region and the clamp distance follow the camera's scouts over the whole
+    film: a crop window, another resolution or another spp gets the frame's VPLs, and the crop's pixels
+    the frame's estimator (a corner crop's own region would shrink the clamp distance many times)."""
+    scene = load("staircase2/scene.xml", 64, 36, 16)
+    vpl = mi.load_dict({"type": "vpl", "num_vpls": 2000, "vpl_candidates": 2})
+    full = np.array(vpl.render(scene, seed=3), dtype=np.float64)[..., :3]
+    ref_vpls, ref_clamp = np.array(vpl.last_vpls.intensity), vpl.last_stats.extra["clamp_distance"]
+    crop = crops.Crop(48, 20, 16, 16)
+    image = crops.render_crop(scene, crop, vpl, 16, seed=3)
+    assert np.array_equal(np.array(vpl.last_vpls.intensity), ref_vpls)
+    assert vpl.last_stats.extra["clamp_distance"] == pytest.approx(ref_clamp, rel=1e-6)
+    assert image.mean() == pytest.approx(crop.of(full).mean(), rel=0.05)
+    small = load("staircase2/scene.xml", 32, 18, 2)
+    vpl.render(small, seed=3)
+    assert np.array_equal(np.array(vpl.last_vpls.intensity), ref_vpls)

@@ -205,11 +205,16 @@ def test_lobes_lower_glossy_error():
     errs, floor = {}, {}
     for lobes in (True, False):
         img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000, "lobes": lobes}, seed=0)
-        assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.03
+        # One glossy VPL lighting glossy rows without cones can hold a few % of this 20k-VPL image,
+        # and a sampled estimator misses it on some seeds: the frame's mean is checked loosely, the
+        # cone pixels' (where the split acts) tightly (docs/design.md, "Tests whose bounds rest on a
+        # measurement").
+        assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.05
         err = metrics.relative_error_map(img, ref)
         if lobes:  # gather point i is sample i mod spp of pixel i // spp
             cos = np.asarray(integ.last_result.lobes.cones.cos).reshape(-1, 2)
             mask = (cos < 1.5).any(axis=1).reshape(err.shape)
+            assert abs(img[mask].mean() / ref[mask].mean() - 1) < 0.03
         errs[lobes] = float(err.mean())
         floor[lobes] = err
     assert mask.mean() > 0.05, "staircase2's floor has lost its cones"
@@ -229,17 +234,23 @@ def test_near_full_budget_glossy_is_close_to_reference():
     # dominate what this test compares (the selection has its own tests)
     common = {"num_vpls": 800, "max_depth": 8, "columns": 799, "max_slice_size": 16, "clamp": 0.01,
               "vpl_candidates": 1}
-    ref, _ = render(scene, {"type": "vpl", "num_vpls": 800, "max_depth": 8, "clamp": 0.01,
-                            "vpl_candidates": 1}, seed=3)
-    img, integ = render(scene, {"type": "lightslice", "glossy_samples": 3, **common}, seed=3)
-    st = integ.last_stats
-    assert st["glossy_gather_points"] > 0 and st["glossy_resampling_rays"] > 0
-    assert st["lobe_gather_points"] > 0
-    paper, _ = render(scene, {"type": "lightslice", "glossy_samples": 1, "glossy_candidates": 1,
-                               "lobes": False, **common}, seed=3)
-    err, err_paper = metrics.avg_relative_error(img, ref), metrics.avg_relative_error(paper, ref)
-    assert err < 0.025 and err < err_paper, (err, err_paper)
-    assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.01
+    # Medians over three seeds: the resampling's ratio weights give an occasional seed a firefly
+    # pixel that holds half its error (docs/design.md, "Tests whose bounds rest on a measurement").
+    err, err_paper, mean_off = [], [], []
+    for seed in (3, 4, 5):
+        ref, _ = render(scene, {"type": "vpl", "num_vpls": 800, "max_depth": 8, "clamp": 0.01,
+                                "vpl_candidates": 1}, seed=seed)
+        img, integ = render(scene, {"type": "lightslice", "glossy_samples": 3, **common}, seed=seed)
+        st = integ.last_stats
+        assert st["glossy_gather_points"] > 0 and st["glossy_resampling_rays"] > 0
+        assert st["lobe_gather_points"] > 0
+        paper, _ = render(scene, {"type": "lightslice", "glossy_samples": 1, "glossy_candidates": 1,
+                                   "lobes": False, **common}, seed=seed)
+        err.append(metrics.avg_relative_error(img, ref))
+        err_paper.append(metrics.avg_relative_error(paper, ref))
+        mean_off.append(abs(metrics.mean_radiance_ratio(img, ref) - 1))
+    assert np.median(err) < 0.025 and np.median(err) < np.median(err_paper), (err, err_paper)
+    assert np.median(mean_off) < 0.01, mean_off
 
 
 def test_cone_lane_decode_matches_a_search():

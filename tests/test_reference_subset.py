@@ -45,12 +45,16 @@ def test_interval_covers_the_full_image_error_at_320x180():
     full, _ = render(scene, {"type": "vpl", "num_vpls": 5000}, seed=0)
     img, ls = render(scene, {"type": "lightslice", "num_vpls": 5000}, seed=0)
     rel, l2 = metrics.avg_relative_error(img, full), metrics.l2_error(img, full)
+    # the width a normal 95 % interval of a 4096-pixel mean would have, from the full image's spread
+    normal_width = 2 * 1.96 * float(metrics.relative_error_map(img, full).std()) / 64
     for seed in range(3):  # three subsets
         errors, ref = R.check_render(ls, scene, img, pixels=4096, seed=seed)
         assert errors.pixels == errors.tiles == 4096  # box filter: single pixels
         lo, hi = errors.avg_rel_error_ci
         assert lo <= rel <= hi and lo < errors.avg_rel_error < hi
-        assert hi - lo < 0.5 * rel  # the interval says something
+        # as wide as the pixel errors' spread says: not a trivial interval (the errors have a heavy
+        # tail, so a subset that holds a few of its pixels gets a wider one)
+        assert 0.5 * normal_width < hi - lo < 2 * normal_width, (hi - lo, normal_width)
         assert ref.gather_points == 4096  # 1 spp, box filter: the subset's own rows only
         assert errors.l2_error_ci[0] <= errors.l2_error <= errors.l2_error_ci[1]
     # The full L2 is not asserted to lie in the interval: here a handful of pixels hold most of the

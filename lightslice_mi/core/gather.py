@@ -5,15 +5,24 @@ the film with its reconstruction filter (:meth:`ADIntegrator.sample_rays`); they
 delta (smooth specular) surfaces, so that mirrors and glass show VPL-lit surfaces, until the first
 surface with a non-delta component. Emission seen along the way (directly visible lights, the
 environment, lights seen in mirrors) is recorded separately: it is not part of A.
+
+The *scouts* (:func:`sample_scouts`) are gather points of the same kind over the sensor's whole film,
+fixed per camera: the VPL stages look at them, not at the render's rows, so a film crop window, the
+resolution or the spp never changes the VPLs of a frame.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
 from mitsuba.ad.integrators.common import ADIntegrator
+
+from lightslice_mi.core.rng import Stream, pcg32
 
 
 @dataclass
@@ -98,9 +107,68 @@ def sample_gather_points(
     ray, weight, pos = integrator.sample_rays(scene, sensor, sampler)
     film = sensor.film()
     grid = film.crop_size() + (2 * film.rfilter().border_size() if film.sample_border() else 0)
-    spp = sampler.sample_count()
-    width = dr.width(pos)
+    return _trace(scene, ray, weight, pos, sampler.next_1d, sampler.next_2d, max_depth,
+                  sampler.sample_count(), (int(grid[0]), int(grid[1])))
 
+
+def set_window(sensor: mi.Sensor, offset: tuple[int, int], size: tuple[int, int]) -> None:
+    """Set the crop window (offset, size in pixels) of the sensor's film."""
+    params = mi.traverse(sensor)
+    prefix = next(k for k in params.keys() if k.endswith("film.size"))[: -len("size")]
+    params[prefix + "crop_size"] = mi.ScalarVector2u(*size)
+    params[prefix + "crop_offset"] = mi.ScalarPoint2u(*offset)
+    params.update()
+
+
+@contextmanager
+def whole_film(sensor: mi.Sensor) -> Iterator[None]:
+    """The sensor with its film's crop window opened to the whole film, restored on exit."""
+    film = sensor.film()
+    size, offset, full = film.crop_size(), film.crop_offset(), film.size()
+    window = (int(size[0]), int(size[1])), (int(offset[0]), int(offset[1]))
+    if window == ((int(full[0]), int(full[1])), (0, 0)):
+        yield
+        return
+    set_window(sensor, (0, 0), (int(full[0]), int(full[1])))
+    try:
+        yield
+    finally:
+        set_window(sensor, window[1], window[0])
+
+
+def sample_scouts(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int) -> GatherPoints:
+    """Gather points of the sensor's whole film, at ``count`` jittered positions of a square grid
+    over it (whatever the film's crop window and spp; a fixed stream).
+
+    They decide where the frame's VPLs go: the camera region (aim and clamp distance) and the pilot
+    rows of the VPL split and selection. Taken from the render's own gather points instead, a crop
+    window would get a region of its own (a smaller clamp distance, VPLs aimed at the crop), i.e. a
+    different estimator from the full frame's, and the VPLs would change with the spp.
+    """
+    side = max(int(math.isqrt(max(count - 1, 0))) + 1, 1)
+    rng = pcg32(0, side * side, Stream.SCOUTS)
+    idx = dr.arange(mi.UInt32, side * side)
+    cell = mi.Vector2f(mi.Float(idx % side), mi.Float(idx // side))
+    uv = (cell + mi.Vector2f(rng.next_float32(), rng.next_float32())) / side
+    time = sensor.shutter_open() + sensor.shutter_open_time() * rng.next_float32()
+    wavelength = rng.next_float32()
+    aperture = (mi.Point2f(rng.next_float32(), rng.next_float32()) if sensor.needs_aperture_sample()
+                else mi.Point2f(0.5))
+    with whole_film(sensor):  # the sensor's samples are relative to its crop window
+        ray, weight = sensor.sample_ray_differential(time, wavelength, mi.Point2f(uv), aperture)
+        pos = uv * mi.ScalarVector2f(sensor.film().size())
+        dr.eval(ray, weight, pos)
+    return _trace(scene, ray, mi.Spectrum(weight), pos,
+                  lambda active: rng.next_float32(active),
+                  lambda active: mi.Point2f(rng.next_float32(active), rng.next_float32(active)),
+                  max_depth, 1, (side, side))
+
+
+def _trace(scene: mi.Scene, ray: mi.RayDifferential3f, weight: mi.Spectrum, pos: mi.Vector2f,
+           next_1d: Callable[[mi.Bool], mi.Float], next_2d: Callable[[mi.Bool], mi.Point2f],
+           max_depth: int, spp: int, grid: tuple[int, int]) -> GatherPoints:
+    """Camera paths from ``ray`` through delta surfaces to their first non-delta surface."""
+    width = dr.width(pos)
     throughput = mi.Spectrum(weight)
     emission = mi.Spectrum(0.0)
     depth = mi.UInt32(0)
@@ -125,7 +193,7 @@ def sample_gather_points(
         active = hit & ~has_non_delta(bsdf, hit) & (bounce + 2 <= max_depth)
         if bounce + 1 >= max_depth:
             break
-        bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active), active)
+        bs, bsdf_weight = bsdf.sample(ctx, si, next_1d(active), next_2d(active), active)
         throughput = dr.select(active, throughput * bsdf_weight, throughput)
         active &= dr.any(throughput != 0.0)
         ray = si.spawn_ray(si.to_world(bs.wo))
@@ -149,7 +217,7 @@ def sample_gather_points(
         pos=pos,
         wavelengths=ray.wavelengths,
         spp=spp,
-        grid=(int(grid[0]), int(grid[1])),
+        grid=grid,
     )
 
 

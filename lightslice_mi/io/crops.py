@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.core.gather import set_window
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io import metrics
 
@@ -45,14 +46,6 @@ def default_crops(width: int, height: int, size: int = 64, count: int = 4) -> li
     return out
 
 
-def _set_window(scene: mi.Scene, offset: tuple[int, int], size: tuple[int, int]) -> None:
-    params = mi.traverse(scene.sensors()[0])
-    prefix = next(k for k in params.keys() if k.endswith("film.size"))[: -len("size")]
-    params[prefix + "crop_size"] = mi.ScalarVector2u(*size)
-    params[prefix + "crop_offset"] = mi.ScalarPoint2u(*offset)
-    params.update()
-
-
 def render_crop(scene: mi.Scene, crop: Crop, integrator: mi.Integrator, spp: int,
                 seed: int = 0) -> np.ndarray:
     """Render only ``crop`` of the scene's film (then restore the full frame); RGB float64 (h, w, 3)."""
@@ -61,12 +54,12 @@ def render_crop(scene: mi.Scene, crop: Crop, integrator: mi.Integrator, spp: int
     full = (int(film.size()[0]), int(film.size()[1]))
     if crop.x < 0 or crop.y < 0 or crop.x + crop.w > full[0] or crop.y + crop.h > full[1]:
         raise LightsliceError(f"crop {crop} does not fit the {full[0]}x{full[1]} film")
-    _set_window(scene, (crop.x, crop.y), (crop.w, crop.h))
+    set_window(scene.sensors()[0], (crop.x, crop.y), (crop.w, crop.h))
     try:
         img = integrator.render(scene, seed=seed, spp=spp)
         return np.array(img, dtype=np.float64)[..., :3]
     finally:
-        _set_window(scene, (int(offset[0]), int(offset[1])), (int(size[0]), int(size[1])))
+        set_window(scene.sensors()[0], (int(offset[0]), int(offset[1])), (int(size[0]), int(size[1])))
 
 
 @dataclass(frozen=True)
