@@ -24,7 +24,7 @@ from lightslice_mi.core.budget import check as check_budget
 from lightslice_mi.core.budget import common_parts
 from lightslice_mi.core.budget import peak as peak_parts
 from lightslice_mi.core.color import channel_luminance
-from lightslice_mi.core.gather import GatherPoints, sample_gather_points, sample_scouts, splat
+from lightslice_mi.core.gather import GatherPoints, sample_gather_points, sample_survey, splat
 from lightslice_mi.core.importance import PILOT_ROWS, pilot_rows, select_vpls
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.region import REGION_SAMPLES, CameraRegion, camera_region
@@ -60,8 +60,8 @@ BASE_PROPERTIES = (
          ":mod:`lightslice_mi.core.allocation`), so a part that carries little light gets few VPLs.\n"
          "Ignored at ``max_depth <= 2`` (all direct).", 0.0, 1.0, low_open=True, high_open=True, auto=-1.0),
     Prop("vpl_pilot_rows", int, PILOT_ROWS, "Pilot gather points that measure each candidate's importance\n"
-         "(uniform among the camera's scouts over the whole film, :func:`lightslice_mi.core.gather.\n"
-         "sample_scouts`; each costs one shadow ray per candidate).", 1, 65536),
+         "(uniform among the camera's survey over the whole film, :func:`lightslice_mi.core.gather.\n"
+         "sample_survey`; each costs one shadow ray per candidate).", 1, 65536),
     Prop("vpl_seed", int, -1, "Seed of the VPLs (generation and selection) alone; -1 uses the render's\n"
          "seed. Fixing the render seed and varying this one shows the noise of the VPL set without the\n"
          "pixel sampling's.", -1, 2**31 - 1),
@@ -168,12 +168,12 @@ class ManyLightsIntegrator(ADIntegrator):
         times = record.times
         film = sensor.film()
         t0 = time.perf_counter()
-        # The VPLs follow the scouts, not the render's rows: a crop window or another spp of the same
+        # The VPLs follow the survey, not the render's rows: a crop window or another spp of the same
         # camera gets the full frame's region, clamp distance and VPLs. Traced before the film is
         # prepared, as they open its crop window.
-        scouts = sample_scouts(scene, sensor, max(REGION_SAMPLES, self.vpl_pilot_rows), self.max_depth)
-        region = camera_region(scene, scouts)
-        t_scouts = time.perf_counter() - t0
+        survey = sample_survey(scene, sensor, max(REGION_SAMPLES, self.vpl_pilot_rows), self.max_depth)
+        region = camera_region(scene, survey)
+        t_survey = time.perf_counter() - t0
         sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
         record.memory_estimate = self.check_memory(film, spp)
         progress.update("gather points", 0.0)
@@ -186,12 +186,12 @@ class ManyLightsIntegrator(ADIntegrator):
             warn(f"{self.plugin_name}: the scene has no emitters: the image is black")
             return FrameMatrix(gp, None, None, None, None, spp)
         progress.update("VPLs", 0.0)
-        t0 = time.perf_counter() - t_scouts
+        t0 = time.perf_counter() - t_survey
         vpl_seed = seed if self.vpl_seed < 0 else self.vpl_seed
-        pick = pilot_rows(scouts, self.vpl_pilot_rows, vpl_seed)  # the split's and the selection's rows
+        pick = pilot_rows(survey, self.vpl_pilot_rows, vpl_seed)  # the split's and the selection's rows
         share = self.vpl_direct_share
         if share < 0.0:
-            split = allocate_split(scene, scouts, region, self.max_depth, vpl_seed, self.aim_share,
+            split = allocate_split(scene, survey, region, self.max_depth, vpl_seed, self.aim_share,
                                    self.clamp, pick)
             share = split.direct_share
             stats.update(split.summary())
@@ -204,12 +204,12 @@ class ManyLightsIntegrator(ADIntegrator):
         useful = None
         if self.vpl_candidates > 1:
             progress.update("VPL importance", 0.0)
-            pool = TransportMatrix(scene, scouts, vpls, self.clamp, self.max_depth)
+            pool = TransportMatrix(scene, survey, vpls, self.clamp, self.max_depth)
             vpls, selection = select_vpls(pool, self.num_vpls, vpl_seed, pick)
             useful = selection.usefulness
             stats.update(selection.summary())
             record.add_kernel(pool.stats.by_stage)
-            del pool, scouts  # the candidates: num_vpls x vpl_candidates VPLs
+            del pool, survey  # the candidates: num_vpls x vpl_candidates VPLs
             release_memory()
             times["vpl_importance"] = selection.seconds
         A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)

@@ -38,7 +38,7 @@ def test_default_crops_fit_and_bad_crops_are_refused():
 
 
 def test_a_crop_window_keeps_the_frames_vpls():
-    """The VPLs, the camera region and the clamp distance follow the camera's scouts over the whole
+    """The VPLs, the camera region and the clamp distance follow the camera's survey over the whole
     film: a crop window, another resolution or another spp gets the frame's VPLs, and the crop's pixels
     the frame's estimator (a corner crop's own region would shrink the clamp distance many times)."""
     scene = load("staircase2/scene.xml", 64, 36, 16)

@@ -6,9 +6,9 @@ delta (smooth specular) surfaces, so that mirrors and glass show VPL-lit surface
 surface with a non-delta component. Emission seen along the way (directly visible lights, the
 environment, lights seen in mirrors) is recorded separately: it is not part of A.
 
-The *scouts* (:func:`sample_scouts`) are gather points of the same kind over the sensor's whole film,
-fixed per camera: the VPL stages look at them, not at the render's rows, so a film crop window, the
-resolution or the spp never changes the VPLs of a frame.
+The camera's *survey* (:func:`sample_survey`) is a set of gather points of the same kind over the
+sensor's whole film, fixed per camera: the VPL stages look at it, not at the render's rows, so a film
+crop window or the spp never changes the VPLs of a frame.
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def whole_film(sensor: mi.Sensor) -> Iterator[None]:
         set_window(sensor, window[1], window[0])
 
 
-def sample_scouts(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int) -> GatherPoints:
+def sample_survey(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int) -> GatherPoints:
     """Gather points of the sensor's whole film, at ``count`` jittered positions of a square grid
     over it (whatever the film's crop window and spp; a fixed stream).
 
@@ -146,7 +146,7 @@ def sample_scouts(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int
     different estimator from the full frame's, and the VPLs would change with the spp.
     """
     side = max(int(math.isqrt(max(count - 1, 0))) + 1, 1)
-    rng = pcg32(0, side * side, Stream.SCOUTS)
+    rng = pcg32(0, side * side, Stream.SURVEY)
     idx = dr.arange(mi.UInt32, side * side)
     cell = mi.Vector2f(mi.Float(idx % side), mi.Float(idx // side))
     uv = (cell + mi.Vector2f(rng.next_float32(), rng.next_float32())) / side

@@ -3,7 +3,7 @@
 A scene's bounding box says little about where light matters: a room on a site plan, a courtyard under a
 sky dome or a corner of a large hall have boxes tens of times larger than what the camera sees. Two
 rules of the VPL core depend on that length scale, so both take it from the camera's gather points
-instead: from its scouts (:func:`lightslice_mi.core.gather.sample_scouts`, over the whole film), so a
+instead: from its survey (:func:`lightslice_mi.core.gather.sample_survey`, over the whole film), so a
 crop window or another spp of the frame keeps them:
 
 * **Aim of infinite emitters.** Particles from an env map, sun/sky, constant or directional emitter

@@ -20,7 +20,7 @@ class Stream(IntEnum):
     PARTICLES = 2  # particle paths; batch b uses PARTICLES + b (b < PARTICLE_BATCHES)
     VPL_SUBSET = 7  # numpy seed offset (default_rng(seed + 7)) of the uniform subset of indirect VPLs;
     #                 a different generator from the PCG32 particle streams, whose tags overlap 7
-    SCOUTS = 0x5C07  # film positions and delta bounces of the frame's scouts (where the VPLs go)
+    SURVEY = 0x5C07  # film positions and delta bounces of the camera's survey (where the VPLs go)
     REGION = 0x2E61  # first bounces that find the camera region
     USEFULNESS = 0x05E1  # rows sampled for the VPL-usefulness diagnostic
     VPL_PILOT_ROWS = 0x9170  # pilot gather points of the importance-driven VPL selection
