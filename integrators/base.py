@@ -173,7 +173,7 @@ class ManyLightsIntegrator(ADIntegrator):
         # prepared, as they open its crop window.
         survey = sample_survey(scene, sensor, max(REGION_SAMPLES, self.vpl_pilot_rows), self.max_depth)
         region = camera_region(scene, survey)
-        t_survey = time.perf_counter() - t0
+        times["survey"] = time.perf_counter() - t0
         sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
         record.memory_estimate = self.check_memory(film, spp)
         progress.update("gather points", 0.0)
@@ -186,7 +186,7 @@ class ManyLightsIntegrator(ADIntegrator):
             warn(f"{self.plugin_name}: the scene has no emitters: the image is black")
             return FrameMatrix(gp, None, None, None, None, spp)
         progress.update("VPLs", 0.0)
-        t0 = time.perf_counter() - t_survey
+        t0 = time.perf_counter()
         vpl_seed = seed if self.vpl_seed < 0 else self.vpl_seed
         pick = pilot_rows(survey, self.vpl_pilot_rows, vpl_seed)  # the split's and the selection's rows
         share = self.vpl_direct_share

@@ -111,7 +111,7 @@ def sample_gather_points(
                   sampler.sample_count(), (int(grid[0]), int(grid[1])))
 
 
-def set_window(sensor: mi.Sensor, offset: tuple[int, int], size: tuple[int, int]) -> None:
+def _set_window(sensor: mi.Sensor, offset: tuple[int, int], size: tuple[int, int]) -> None:
     """Set the crop window (offset, size in pixels) of the sensor's film."""
     params = mi.traverse(sensor)
     prefix = next(k for k in params.keys() if k.endswith("film.size"))[: -len("size")]
@@ -121,19 +121,19 @@ def set_window(sensor: mi.Sensor, offset: tuple[int, int], size: tuple[int, int]
 
 
 @contextmanager
-def whole_film(sensor: mi.Sensor) -> Iterator[None]:
-    """The sensor with its film's crop window opened to the whole film, restored on exit."""
+def crop_window(sensor: mi.Sensor, offset: tuple[int, int], size: tuple[int, int]) -> Iterator[None]:
+    """The sensor with its film's crop window set to (offset, size), restored on exit."""
     film = sensor.film()
-    size, offset, full = film.crop_size(), film.crop_offset(), film.size()
-    window = (int(size[0]), int(size[1])), (int(offset[0]), int(offset[1]))
-    if window == ((int(full[0]), int(full[1])), (0, 0)):
+    old_size, old_offset = film.crop_size(), film.crop_offset()
+    old = (int(old_offset[0]), int(old_offset[1])), (int(old_size[0]), int(old_size[1]))
+    if old == (tuple(offset), tuple(size)):
         yield
         return
-    set_window(sensor, (0, 0), (int(full[0]), int(full[1])))
+    _set_window(sensor, offset, size)
     try:
         yield
     finally:
-        set_window(sensor, window[1], window[0])
+        _set_window(sensor, *old)
 
 
 def sample_survey(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int) -> GatherPoints:
@@ -145,7 +145,7 @@ def sample_survey(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int
     window would get a region of its own (a smaller clamp distance, VPLs aimed at the crop), i.e. a
     different estimator from the full frame's, and the VPLs would change with the spp.
     """
-    side = max(int(math.isqrt(max(count - 1, 0))) + 1, 1)
+    side = math.isqrt(max(count, 1) - 1) + 1
     rng = pcg32(0, side * side, Stream.SURVEY)
     idx = dr.arange(mi.UInt32, side * side)
     cell = mi.Vector2f(mi.Float(idx % side), mi.Float(idx // side))
@@ -154,12 +154,13 @@ def sample_survey(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int
     wavelength = rng.next_float32()
     aperture = (mi.Point2f(rng.next_float32(), rng.next_float32()) if sensor.needs_aperture_sample()
                 else mi.Point2f(0.5))
-    with whole_film(sensor):  # the sensor's samples are relative to its crop window
+    full = sensor.film().size()
+    # the sensor's samples are relative to its crop window
+    with crop_window(sensor, (0, 0), (int(full[0]), int(full[1]))):
         ray, weight = sensor.sample_ray_differential(time, wavelength, mi.Point2f(uv), aperture)
-        pos = uv * mi.ScalarVector2f(sensor.film().size())
+        pos = uv * mi.ScalarVector2f(full)
         dr.eval(ray, weight, pos)
-    return _trace(scene, ray, mi.Spectrum(weight), pos,
-                  lambda active: rng.next_float32(active),
+    return _trace(scene, ray, mi.Spectrum(weight), pos, rng.next_float32,
                   lambda active: mi.Point2f(rng.next_float32(active), rng.next_float32(active)),
                   max_depth, 1, (side, side))
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.gather import set_window
+from lightslice_mi.core.gather import crop_window
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io import metrics
 
@@ -49,17 +49,14 @@ def default_crops(width: int, height: int, size: int = 64, count: int = 4) -> li
 def render_crop(scene: mi.Scene, crop: Crop, integrator: mi.Integrator, spp: int,
                 seed: int = 0) -> np.ndarray:
     """Render only ``crop`` of the scene's film (then restore the full frame); RGB float64 (h, w, 3)."""
-    film = scene.sensors()[0].film()
-    size, offset = film.crop_size(), film.crop_offset()
+    sensor = scene.sensors()[0]
+    film = sensor.film()
     full = (int(film.size()[0]), int(film.size()[1]))
     if crop.x < 0 or crop.y < 0 or crop.x + crop.w > full[0] or crop.y + crop.h > full[1]:
         raise LightsliceError(f"crop {crop} does not fit the {full[0]}x{full[1]} film")
-    set_window(scene.sensors()[0], (crop.x, crop.y), (crop.w, crop.h))
-    try:
+    with crop_window(sensor, (crop.x, crop.y), (crop.w, crop.h)):
         img = integrator.render(scene, seed=seed, spp=spp)
         return np.array(img, dtype=np.float64)[..., :3]
-    finally:
-        set_window(scene.sensors()[0], (int(offset[0]), int(offset[1])), (int(size[0]), int(size[1])))
 
 
 @dataclass(frozen=True)
