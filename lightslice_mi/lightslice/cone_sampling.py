@@ -9,37 +9,39 @@ VPLs. Inside a narrow lobe the row A(i, j), j in K_i, is close to a product of c
 (Y(I_j) the luminance of the VPL's intensity, F_i the gather point's lobe at the angle from its mirror
 direction r_i, from the probe's radial profile in :class:`~lightslice_mi.lightslice.lobes.LobeCones`,
 G the clamped geometry term, cos_j the emitter's cosine), which needs no BSDF call and no ray. So
-the cone pairs are still enumerated and tested (:func:`~lightslice_mi.lightslice.lobes.cone_pairs`),
-but only S of a cone's pairs are evaluated: drawn with replacement with probability
-p(j) = a(i, j) / sum_{k in K_i} a(i, k) (stratified: the t-th draw inverts the cumulative sum at
-(t + u_t) / S), and
+every candidate of a gather point is still tested and its proxy computed, but only S of a cone's
+pairs are evaluated: drawn with replacement with probability p(j) = a(i, j) / sum_{k in K_i} a(i, k)
+(stratified: the t-th draw inverts the cumulative sum at (t + u_t) / S), and
 
     sum_{j in K_i} A(i, j)  ~  1/S sum_t A(i, j_t) / p(j_t)
 
 which is unbiased wherever a(i, j) > 0 for every j with A(i, j) != 0 (every factor is floored above
 zero, except Y(I_j), which is zero only where A is). A cone with at most S pairs is summed exactly.
 What the proxy misses (visibility, the VPL's own BSDF, texture) only adds variance.
+
+No pair is stored: one lane per gather point walks its candidate list for the total and the cone's
+size, keeping the running sum at every ``CHECKPOINT``-th candidate (:func:`cone_totals`); then one
+lane per draw bisects those checkpoints for its target and walks at most ``CHECKPOINT`` candidates
+from there, redoing the same sums in the same order (:func:`cone_draws`). So the memory is a few
+bytes per candidate tested, not per pair, and the draws do not depend on how the work is split.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.backend.jit import set_llvm_block_size
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
-from lightslice_mi.lightslice.lobes import (
-    LOBE_ANGLES,
-    LobeCones,
-    cone_pairs,
-)
+from lightslice_mi.lightslice.lobes import LOBE_ANGLES, LobeCones
 
 #: Least lobe factor F_i, as a fraction of its peak: a floor against a profile that undershoots.
 LOBE_FLOOR = 1e-3
@@ -50,6 +52,14 @@ COS_FLOOR = 1e-3
 LOBE_SAMPLES = 256
 #: Bits of a draw's index in its random key (S < 2^16).
 DRAW_BITS = 16
+#: Candidates between two checkpoints of a cone's running sum (:func:`cone_totals`), a power of 2.
+CHECKPOINT_BITS = 3
+CHECKPOINT = 1 << CHECKPOINT_BITS
+#: Most cone gather points, and most checkpoints (12 bytes each), per launch of :func:`sample_cones`.
+STREAM_LANES = 1 << 16
+CHECKPOINT_BUDGET = 1 << 24
+#: Dr.Jit LLVM block size (lanes per parallel task) for the cone walks, whose lengths differ by lane.
+LOOP_BLOCK = 1024
 
 
 def lobe_factor(angles: tuple[float, ...], profile: list[mi.Float], smooth: mi.Float,
@@ -64,26 +74,41 @@ def lobe_factor(angles: tuple[float, ...], profile: list[mi.Float], smooth: mi.F
     return dr.maximum(smooth + e, LOBE_FLOOR * (smooth + profile[0]))
 
 
-def pair_proxy(A: TransportMatrix, axis: mi.Vector3f, angles: tuple[float, ...], profile: list[mi.Float],
-               smooth: mi.Float, lum: mi.Float, i: mi.UInt32, j: mi.UInt32) -> mi.Float:
-    """a(i, j) of the module docstring (symbolic); ``axis``, ``profile`` and ``smooth`` are per gather
-    point, ``lum`` = Y(I_j) per VPL."""
+class ConeSide(NamedTuple):
+    """Gather point i's side of the proxy a(i, j), gathered once per gather point."""
+
+    x: mi.Point3f
+    axis: mi.Vector3f
+    cos: mi.Float
+    profile: list[mi.Float]
+    smooth: mi.Float
+
+
+def cone_side(A: TransportMatrix, cones: LobeCones, i: mi.UInt32) -> ConeSide:
+    """Gather point i's position, cone K_i and lobe profile."""
+    return ConeSide(dr.gather(mi.Point3f, A.gp.si.p, i), dr.gather(mi.Vector3f, cones.axis, i),
+                    dr.gather(mi.Float, cones.cos, i), [dr.gather(mi.Float, a, i) for a in cones.profile],
+                    dr.gather(mi.Float, cones.smooth, i))
+
+
+def pair_proxy(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lum: mi.Float,
+               j: mi.UInt32) -> tuple[mi.Bool, mi.Float]:
+    """Whether VPL j lies in K_i (as :func:`~lightslice_mi.lightslice.lobes.in_cone`) and a(i, j) of
+    the module docstring (symbolic), for gather point i's ``side``; ``lum`` = Y(I_j) per VPL."""
     vp = A.vpls
-    x = dr.gather(mi.Point3f, A.gp.si.p, i)
-    r = dr.gather(mi.Vector3f, axis, i)
     p = dr.gather(mi.Point3f, vp.p, j)
     nv = dr.gather(mi.Vector3f, vp.n, j)
     kind = dr.gather(mi.UInt32, vp.kind, j)
     is_dir = kind == VPLKind.DIRECTIONAL
-    d = p - x
+    d = p - side.x
     dist2 = dr.squared_norm(d)
     w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
-    f = lobe_factor(angles, [dr.gather(mi.Float, a, i) for a in profile], dr.gather(mi.Float, smooth, i),
-                    dr.dot(w, r))
+    cos_a = dr.dot(w, side.axis)
+    f = lobe_factor(angles, side.profile, side.smooth, cos_a)
     geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, A.d_min * A.d_min)))
     cos_l = -dr.dot(nv, w)
     cos_e = dr.select(kind == VPLKind.SURFACE, cos_l, dr.select(kind == VPLKind.INDIRECT, dr.abs(cos_l), 1.0))
-    return dr.gather(mi.Float, lum, j) * f * geom * dr.maximum(cos_e, COS_FLOOR)
+    return cos_a >= side.cos, dr.gather(mi.Float, lum, j) * f * geom * dr.maximum(cos_e, COS_FLOOR)
 
 
 def vpl_luminance(A: TransportMatrix) -> mi.Float:
@@ -93,71 +118,71 @@ def vpl_luminance(A: TransportMatrix) -> mi.Float:
     return lum
 
 
-def invert(cdf: mi.Float64, target: mi.Float64, first: mi.UInt32, last: mi.UInt32) -> mi.UInt32:
-    """The least k in first .. last with cdf[k] > target (``last`` where none is): a binary search."""
+def cone_totals(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lum: mi.Float,
+                cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32, ck_first: mi.UInt32, ck_sum: mi.Float64,
+                ck_hits: mi.UInt32) -> tuple[mi.Float64, mi.UInt32]:
+    """Per gather point, sum_{j in K_i} a(i, j) and |K_i| over its candidates cand[first:last], in
+    list order; the running sum and hit count before every ``CHECKPOINT``-th candidate go to
+    ``ck_sum`` / ``ck_hits`` from ``ck_first`` on (:func:`cone_draws` starts its walks there)."""
 
-    def body(lo, hi):
-        mid = (lo + hi) >> 1
-        right = dr.gather(mi.Float64, cdf, mid) <= target
-        return dr.select(right, mid + 1, lo), dr.select(right, hi, mid)
+    def body(k, total, count):
+        local = k - first
+        at = (local & (CHECKPOINT - 1)) == 0
+        pos = ck_first + (local >> CHECKPOINT_BITS)
+        dr.scatter(ck_sum, total, pos, at)
+        dr.scatter(ck_hits, count, pos, at)
+        hit, a = pair_proxy(A, side, angles, lum, dr.gather(mi.UInt32, cand, k))
+        return k + 1, dr.select(hit, total + mi.Float64(a), total), dr.select(hit, count + 1, count)
 
-    lo, _ = dr.while_loop((mi.UInt32(first), mi.UInt32(last)), lambda lo, hi: lo < hi, body)
-    return lo
+    width = dr.width(first)
+    state = (mi.UInt32(first), dr.zeros(mi.Float64, width), dr.zeros(mi.UInt32, width))
+    _, total, count = dr.while_loop(state, lambda k, *_: k < last, body)
+    return total, count
 
 
-def sample_pairs(A: TransportMatrix, chunks: Iterable[tuple[mi.UInt32, ...]], out: mi.Spectrum, samples: int,
-                 seed: int, stage: str = "lobes") -> int:
-    """Add 1/S sum_t A(i, j_t) / p(j_t) (module docstring) to ``out[i]`` from chunks ``(g, i, j, a)``
-    of a gather point's pairs with their proxies, a gather point's pairs consecutive and in one
-    chunk; returns the shadow rays traced."""
-    salt = stream_key(seed, Stream.LOBE_SAMPLE)
-    S = int(samples)
-    rays = 0
-    t0 = time.perf_counter()
-    for _, i, j, a in chunks:
-        L = dr.width(i)
-        k = dr.arange(mi.UInt32, L)
-        first = (k == 0) | (i != dr.gather(mi.UInt32, i, dr.maximum(k, 1) - 1))
-        start = dr.compress(first)  # each gather point's first pair in the chunk
-        nseg = dr.width(start)
-        seg = dr.cumsum(mi.UInt32(first)) - 1  # the gather point's segment of the chunk
-        s1 = dr.arange(mi.UInt32, nseg) + 1
-        length = dr.select(s1 < nseg, dr.gather(mi.UInt32, start, dr.minimum(s1, nseg - 1)), L) - start
-        cdf = dr.cumsum(mi.Float64(a))
-        dr.eval(seg, length, cdf)
-        # cones of at most S pairs: every pair, exactly
-        idx = dr.compress(dr.gather(mi.UInt32, length, seg) <= S)
-        if dr.width(idx):
-            ii = dr.gather(mi.UInt32, i, idx)
-            dr.scatter_reduce(dr.ReduceOp.Add, out, A.element(ii, dr.gather(mi.UInt32, j, idx)), ii)
-            dr.eval(out)
-            rays += dr.width(idx)
-        big = dr.compress(length > S)
-        nb = dr.width(big)
-        if nb == 0:
-            continue
-        lane = dr.arange(mi.UInt32, nb * S)
-        sb = dr.gather(mi.UInt32, big, lane // S)
-        t = lane % S
-        st = dr.gather(mi.UInt32, start, sb)
-        end = st + dr.gather(mi.UInt32, length, sb) - 1
-        base = dr.select(st > 0, dr.gather(mi.Float64, cdf, dr.maximum(st, 1) - 1), 0.0)
-        total = dr.gather(mi.Float64, cdf, end) - base
-        ii = dr.gather(mi.UInt32, i, st)
-        key = (mi.UInt64(ii) << DRAW_BITS) | mi.UInt64(t)
-        u = (mi.Float64(t) + mi.Float64(uniform32(key, salt))) * (1.0 / S)
-        target = base + u * total
-        lo = invert(cdf, target, st, end)
-        below = dr.select(lo > st, dr.gather(mi.Float64, cdf, dr.maximum(lo, 1) - 1), base)
-        mass = dr.gather(mi.Float64, cdf, lo) - below  # p(j) total: what the inversion gives j
-        weight = mi.Float(total / (mass * S))
-        value = A.element(ii, dr.gather(mi.UInt32, j, lo), mass > 0) * weight
-        dr.scatter_reduce(dr.ReduceOp.Add, out, dr.select(dr.isfinite(value), value, 0.0), ii)
-        dr.eval(out)
-        rays += nb * S
-    dr.sync_thread()
-    A.stats.add(stage, rays, time.perf_counter() - t0)
-    return rays
+def cone_draws(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lum: mi.Float, cand: mi.UInt32,
+               first: mi.UInt32, last: mi.UInt32, i: mi.UInt32, t: mi.UInt32, exact: mi.Bool,
+               scale: mi.Float64, ck_first: mi.UInt32, ck_count: mi.UInt32, ck_sum: mi.Float64,
+               ck_hits: mi.UInt32, salt: int) -> tuple[mi.UInt32, mi.Float]:
+    """Draw t of gather point i (one lane each; the per-gather-point arguments gathered per lane):
+    ``(j, weight)``. Where its cone has at most S pairs (``exact``) the t-th pair with weight 1, else
+    the pair where the running sum of a(i, .) first exceeds the target (t + u_t) ``scale`` (``scale``
+    = total / S: a stratified draw with p(j) = a(i, j) / total), with weight ``scale`` / a(i, j).
+    The checkpoint before the target is found by bisection and the walk from it redoes
+    :func:`cone_totals`' sums in the same order, so it meets the target where the inverse of the
+    cumulative sum does."""
+    key = (mi.UInt64(i) << DRAW_BITS) | mi.UInt64(t)
+    target = (mi.Float64(t) + mi.Float64(uniform32(key, salt))) * scale
+
+    def below(b: mi.UInt32) -> mi.Bool:
+        pos = ck_first + b
+        return dr.select(exact, dr.gather(mi.UInt32, ck_hits, pos) <= t,
+                         dr.gather(mi.Float64, ck_sum, pos) <= target)
+
+    def bisect(lo, hi):
+        mid = (lo + hi + 1) >> 1
+        ok = below(mid)
+        return dr.select(ok, mid, lo), dr.select(ok, hi, mid - 1)
+
+    b, _ = dr.while_loop((dr.zeros(mi.UInt32, dr.width(t)), ck_count - 1), lambda lo, hi: lo < hi, bisect)
+    pos = ck_first + b
+
+    def walk(k, c, h, found, j_y, a_y):
+        j = dr.gather(mi.UInt32, cand, k)
+        hit, a = pair_proxy(A, side, angles, lum, j)
+        c_new = c + mi.Float64(a)
+        here = hit & dr.select(exact, h == t, c_new > target)
+        return (k + 1, dr.select(hit, c_new, c), dr.select(hit, h + 1, h), here,
+                dr.select(hit, j, j_y), dr.select(hit, a, a_y))
+
+    width = dr.width(t)
+    state = (first + (b << CHECKPOINT_BITS), dr.gather(mi.Float64, ck_sum, pos),
+             dr.gather(mi.UInt32, ck_hits, pos), dr.zeros(mi.Bool, width), dr.zeros(mi.UInt32, width),
+             dr.zeros(mi.Float, width))
+    # a target the rounded running sum never reaches ends on the last pair, as the inverse does
+    _, _, _, _, j, a = dr.while_loop(state, lambda k, c, h, found, *_: ~found & (k < last), walk)
+    weight = dr.select(exact, 1.0, mi.Float(scale / mi.Float64(dr.maximum(a, 1e-30))))
+    return j, dr.select(a > 0.0, weight, 0.0)
 
 
 def sample_cones(A: TransportMatrix, cones: LobeCones, group: np.ndarray, g_start: np.ndarray,
@@ -165,14 +190,80 @@ def sample_cones(A: TransportMatrix, cones: LobeCones, group: np.ndarray, g_star
                  stage: str = "lobes") -> int:
     """Add each cone's estimated sum (module docstring) to ``out[i]`` for the cone gather points
     ``gids``, whose group ``group[i]`` has the candidates ``g_cand[g_start[k]:g_start[k + 1]]``
-    (:func:`~lightslice_mi.lightslice.lobes.group_candidates`); returns the shadow rays traced."""
+    (:func:`~lightslice_mi.lightslice.lobes.group_candidates`); returns the shadow rays traced.
+
+    No pair is stored: a lane per gather point walks its list once for the totals and checkpoints
+    (:func:`cone_totals`; lanes by group, so neighbouring lanes read the same VPLs), then a lane per
+    draw walks at most ``CHECKPOINT`` candidates from its checkpoint (:func:`cone_draws`)."""
     if len(gids) == 0 or len(g_cand) == 0:
         return 0
     lum = vpl_luminance(A)
     angles = (0.0, *LOBE_ANGLES)
+    salt = stream_key(seed, Stream.LOBE_SAMPLE)
+    S = int(samples)
+    grp = group[gids].astype(np.int64)
+    order = np.argsort(grp, kind="stable")
+    gids, grp = gids[order], grp[order]
+    cand = mi.UInt32(g_cand)
+    rays = 0
+    t0 = time.perf_counter()
+    length = (g_start[grp + 1] - g_start[grp]).astype(np.int64)
+    n_ck = np.maximum((length + CHECKPOINT - 1) >> CHECKPOINT_BITS, 1)
+    old_block = set_llvm_block_size(LOOP_BLOCK)  # the lanes' loops differ in length: many small tasks
+    try:
+        for b0, b1 in checkpoint_launches(n_ck):
+            rays += _sample_launch(A, cones, angles, lum, cand, gids[b0:b1], g_start[grp[b0:b1]],
+                                   g_start[grp[b0:b1] + 1], n_ck[b0:b1], out, S, salt)
+    finally:
+        if old_block is not None:
+            set_llvm_block_size(old_block)
+    dr.sync_thread()
+    A.stats.add(stage, rays, time.perf_counter() - t0)
+    return rays
 
-    def weigh(i: mi.UInt32, j: mi.UInt32) -> mi.Float:
-        return pair_proxy(A, cones.axis, angles, list(cones.profile), cones.smooth, lum, i, j)
 
-    chunks = cone_pairs(A, cones, gids, group[gids].astype(np.int64), g_start, g_cand, weigh=weigh)
-    return sample_pairs(A, chunks, out, samples, seed, stage)
+def checkpoint_launches(n_ck: np.ndarray) -> list[tuple[int, int]]:
+    """Ranges of cone gather points of at most ``STREAM_LANES`` lanes and ``CHECKPOINT_BUDGET``
+    checkpoints each (at least one gather point)."""
+    off = np.concatenate([[0], np.cumsum(n_ck)])
+    out, b0 = [], 0
+    while b0 < len(n_ck):
+        b1 = int(np.searchsorted(off, off[b0] + CHECKPOINT_BUDGET, side="right")) - 1
+        b1 = min(len(n_ck), b0 + STREAM_LANES, max(b1, b0 + 1))
+        out.append((b0, b1))
+        b0 = b1
+    return out
+
+
+def _sample_launch(A: TransportMatrix, cones: LobeCones, angles: tuple[float, ...], lum: mi.Float,
+                   cand: mi.UInt32, gids: np.ndarray, first_np: np.ndarray, last_np: np.ndarray,
+                   n_ck: np.ndarray, out: mi.Spectrum, S: int, salt: int) -> int:
+    """:func:`sample_cones` for one launch of gather points; returns the shadow rays traced."""
+    i = mi.UInt32(gids.astype(np.uint32))
+    first, last = mi.UInt32(first_np.astype(np.uint32)), mi.UInt32(last_np.astype(np.uint32))
+    ck0 = np.concatenate([[0], np.cumsum(n_ck)[:-1]])
+    ck_first = mi.UInt32(ck0.astype(np.uint32))
+    ck_sum, ck_hits = dr.zeros(mi.Float64, int(n_ck.sum())), dr.zeros(mi.UInt32, int(n_ck.sum()))
+    total, count = cone_totals(A, cone_side(A, cones, i), angles, lum, cand, first, last, ck_first, ck_sum,
+                               ck_hits)
+    dr.eval(total, count, ck_sum, ck_hits)
+    count_np = np.asarray(count).astype(np.int64)
+    draws = np.where(count_np <= S, count_np, S)
+    if draws.sum() == 0:
+        return 0
+    lane = np.repeat(np.arange(len(gids)), draws)
+    t_np = np.arange(len(lane)) - np.repeat(np.cumsum(draws) - draws, draws)
+    g = mi.UInt32(lane.astype(np.uint32))
+    t = mi.UInt32(t_np.astype(np.uint32))
+    ii = dr.gather(mi.UInt32, i, g)
+    exact = dr.gather(mi.UInt32, count, g) <= S
+    scale = dr.gather(mi.Float64, total, g) * (1.0 / S)
+    ck_count = mi.UInt32(n_ck.astype(np.uint32))
+    f_g, l_g, c0_g, cn_g = (dr.gather(mi.UInt32, v, g) for v in (first, last, ck_first, ck_count))
+    j, weight = cone_draws(A, cone_side(A, cones, ii), angles, lum, cand, f_g, l_g, ii, t, exact, scale, c0_g,
+                           cn_g, ck_sum, ck_hits, salt)
+    dr.eval(j, weight)
+    value = A.element(ii, j, weight > 0.0) * weight
+    dr.scatter_reduce(dr.ReduceOp.Add, out, dr.select(dr.isfinite(value), value, 0.0), ii)
+    dr.eval(out)
+    return len(lane)

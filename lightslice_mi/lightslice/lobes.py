@@ -75,6 +75,8 @@ CHUNK = 1 << 22
 GROUP_TESTS = 1 << 31
 #: Gather points per group of the cone sums' second candidate filter (docs/design.md, "Cone groups").
 CONE_GROUP = 16
+#: Groups per super-group, whose lists filter the slice's for its groups (docs/design.md, "Cone groups").
+SUPER_GROUP = 4
 #: Group x slice-candidate tests per batch of :func:`grouped_cone_sums` (its lists: <= 4 bytes each).
 GROUP_LIST_TESTS = 1 << 27
 
@@ -259,6 +261,18 @@ def point_groups(has: np.ndarray, slice_id: np.ndarray,
     return group_id, group_slice
 
 
+def super_groups(group_slice: np.ndarray, size: int = SUPER_GROUP) -> np.ndarray:
+    """Per group of :func:`cone_groups` (ordered by slice), its super-group: runs of at most ``size``
+    consecutive groups of one slice."""
+    if len(group_slice) == 0:
+        return np.zeros(0, np.int64)
+    first = np.searchsorted(group_slice, group_slice, side="left")
+    rank = np.arange(len(group_slice)) - first
+    new = np.ones(len(group_slice), bool)
+    new[1:] = (group_slice[1:] != group_slice[:-1]) | (rank[1:] % size == 0)
+    return np.cumsum(new) - 1
+
+
 def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray, start: np.ndarray,
                      cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per group of :func:`cone_groups` (``bounds``: its :func:`_cone_bounds`, ``group_slice``: its
@@ -273,20 +287,25 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
     a_d = mi.Vector3f(*(a[:, k].astype(np.float32) for k in range(3)))
     # float32 rounding: a margin on every bound keeps the filter a superset of the exact test
     rho_d = mi.Float((rho * (1 + 1e-5) + 1e-6).astype(np.float32))
-    lim_d = mi.Float((beta + theta + 1e-3).astype(np.float32))
+    lim = beta + theta + 1e-3
+    cos_d, sin_d = mi.Float(np.cos(lim).astype(np.float32)), mi.Float(np.sin(lim).astype(np.float32))
+    wide_d = mi.Bool(lim >= np.pi)
     vp = A.vpls
 
     def may_hit(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+        # angle(d, a) <= lim + asin(rho / |d|), compared as cosines: cos(lim + spread) by the sum rule
         c = dr.gather(mi.Point3f, c_d, g)
         ax = dr.gather(mi.Vector3f, a_d, g)
-        rho_g, lim = dr.gather(mi.Float, rho_d, g), dr.gather(mi.Float, lim_d, g)
+        rho_g = dr.gather(mi.Float, rho_d, g)
+        cl, sl = dr.gather(mi.Float, cos_d, g), dr.gather(mi.Float, sin_d, g)
         is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
         d = dr.select(is_dir, dr.gather(mi.Vector3f, vp.n, j), dr.gather(mi.Point3f, vp.p, j) - c)
-        dist = dr.norm(d)
-        cosang = dr.dot(d, ax) / dr.maximum(dist, 1e-30)
-        spread = dr.select(is_dir, 0.0, dr.asin(dr.clip(rho_g / dr.maximum(dist, 1e-30), 0.0, 1.0)))
-        bound = lim + spread
-        return (dr.acos(dr.clip(cosang, -1.0, 1.0)) <= bound) | (bound >= np.pi) | (~is_dir & (dist <= rho_g))
+        dist2 = dr.squared_norm(d)
+        s_sp = dr.select(is_dir, 0.0, dr.minimum(rho_g * rho_g / dr.maximum(dist2, 1e-30), 1.0))
+        c_sp = dr.sqrt(1.0 - s_sp)  # cos of the spread; s_sp is its sin squared
+        wide = dr.gather(mi.Bool, wide_d, g) | (cl <= -c_sp)  # lim + spread >= pi
+        inside = dr.dot(d, ax) >= (cl * c_sp - sl * dr.sqrt(s_sp)) * dr.sqrt(dist2)
+        return inside | wide | (~is_dir & (dist2 <= rho_g * rho_g))
 
     return filter_lists(A, group_slice, start, cand, may_hit)
 
@@ -399,16 +418,14 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
 
 
 def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gslice: np.ndarray,
-               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None,
-               weigh=None) -> Iterator[tuple[mi.UInt32, ...]]:
+               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None
+               ) -> Iterator[tuple[mi.UInt32, ...]]:
     """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
 
     Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
     candidates of its slice in lanes of at most ``CHUNK``; hits are compressed. With ``strata``
     (``(stride, first)`` per gather point, :func:`cone_strata`) gather point g is tested only against
-    its candidates first[g], first[g] + stride[g], ... With ``weigh(i, j)`` (a Float, computed in the
-    test's kernel) the chunks are ``(g, i, j, weigh(i, j))`` and end at gather-point boundaries, so
-    that a gather point's pairs come in one chunk (unless it alone has more than ``CHUNK`` tests).
+    its candidates first[g], first[g] + stride[g], ...
     """
     if len(gids) == 0 or len(cand) == 0:
         return
@@ -430,7 +447,7 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
         off_d = mi.UInt32(local.astype(np.uint32))
         gid_d = mi.UInt32(gids[g0:g1].astype(np.uint32))
         cstart_d = mi.UInt32(start[gslice[g0:g1]].astype(np.uint32))
-        for l0, width in lane_chunks(local, total, weigh is not None):
+        for l0, width in lane_chunks(total):
             lane = dr.arange(mi.UInt32, width) + dr.opaque(mi.UInt32, l0)
             g = decode_lanes(local, l0, width)
             c = lane - dr.gather(mi.UInt32, off_d, g)
@@ -440,29 +457,20 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
             j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
             i = dr.gather(mi.UInt32, gid_d, g)
             hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
-            extra = [] if weigh is None else [weigh(i, j)]
-            dr.schedule(hit, g, i, j, extra)
+            dr.schedule(hit, g, i, j)
             idx = dr.compress(hit)
             if dr.width(idx) == 0:
                 continue
             g, i, j = (dr.gather(mi.UInt32, v, idx) for v in (g, i, j))
-            extra = [dr.gather(mi.Float, v, idx) for v in extra]
             g = g + dr.opaque(mi.UInt32, g0)
-            dr.eval(g, i, j, extra)
-            yield (g, i, j, *extra)
+            dr.eval(g, i, j)
+            yield g, i, j
 
 
-def lane_chunks(off: np.ndarray, total: int, aligned: bool) -> Iterator[tuple[int, int]]:
-    """(first lane, width) of the test chunks over ``total`` lanes; ``aligned``: ending at the
-    gather points' boundaries ``off`` where a chunk of at most ``CHUNK`` lanes can."""
-    l0 = 0
-    while l0 < total:
-        end = min(total, l0 + CHUNK)
-        if aligned and end < total:
-            b = int(off[np.searchsorted(off, end, side="right") - 1])
-            end = b if b > l0 else end
-        yield l0, end - l0
-        l0 = end
+def lane_chunks(total: int) -> Iterator[tuple[int, int]]:
+    """(first lane, width) of the test chunks of at most ``CHUNK`` lanes over ``total`` lanes."""
+    for l0 in range(0, total, CHUNK):
+        yield l0, min(CHUNK, total - l0)
 
 
 def decode_lanes(off: np.ndarray, l0: int, width: int) -> mi.UInt32:
@@ -503,12 +511,20 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
         return 0
     has = group_id < count
     bounds = _cone_bounds(A, cones, has, group_id[has], count)
+    sup = super_groups(group_slice)
+    n_sup = int(sup[-1]) + 1
+    sup_slice = group_slice[np.searchsorted(sup, np.arange(n_sup))]
+    sup_bounds = _cone_bounds(A, cones, has, sup[group_id[has]], n_sup)
     if samples > 0:
         from lightslice_mi.lightslice import cone_sampling  # it builds on this module
     pairs = 0
     for b0, b1, gids, local in group_batches(group_id, group_slice, start):
-        g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), group_slice[b0:b1],
-                                           start, cand)
+        s0, s1 = int(sup[b0]), int(sup[b1 - 1]) + 1
+        s_start, s_cand = group_candidates(A, tuple(v[s0:s1] for v in sup_bounds), sup_slice[s0:s1], start,
+                                           cand)
+        g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), sup[b0:b1] - s0, s_start,
+                                           s_cand)
+        del s_start, s_cand
         if samples > 0:
             pairs += cone_sampling.sample_cones(A, cones, local, g_start, g_cand, gids, out, samples, seed,
                                                 stage)
