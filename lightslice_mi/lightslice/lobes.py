@@ -246,13 +246,7 @@ def point_groups(has: np.ndarray, slice_id: np.ndarray,
     sid = slice_id[gids].astype(np.int64)
     order = np.argsort(sid, kind="stable")
     sorted_sid = sid[order]
-    first = np.searchsorted(sorted_sid, sorted_sid, side="left")
-    rank = np.arange(len(gids)) - first
-    # a new group at every slice change and every ``size`` points within a slice
-    new = np.ones(len(gids), bool)
-    if len(gids):
-        new[1:] = (sorted_sid[1:] != sorted_sid[:-1]) | (rank[1:] % size == 0)
-    g_sorted = np.cumsum(new) - 1
+    g_sorted = runs(sorted_sid, size)
     count = int(g_sorted[-1]) + 1 if len(gids) else 0
     group_id = np.full(len(slice_id), count, np.int64)
     group_id[gids[order]] = g_sorted
@@ -261,16 +255,21 @@ def point_groups(has: np.ndarray, slice_id: np.ndarray,
     return group_id, group_slice
 
 
+def runs(key: np.ndarray, size: int) -> np.ndarray:
+    """Run ids of a sorted ``key``: a new run at every change of key and every ``size`` entries of
+    one key."""
+    if len(key) == 0:
+        return np.zeros(0, np.int64)
+    rank = np.arange(len(key)) - np.searchsorted(key, key, side="left")
+    new = np.ones(len(key), bool)
+    new[1:] = (key[1:] != key[:-1]) | (rank[1:] % size == 0)
+    return np.cumsum(new) - 1
+
+
 def super_groups(group_slice: np.ndarray, size: int = SUPER_GROUP) -> np.ndarray:
     """Per group of :func:`cone_groups` (ordered by slice), its super-group: runs of at most ``size``
     consecutive groups of one slice."""
-    if len(group_slice) == 0:
-        return np.zeros(0, np.int64)
-    first = np.searchsorted(group_slice, group_slice, side="left")
-    rank = np.arange(len(group_slice)) - first
-    new = np.ones(len(group_slice), bool)
-    new[1:] = (group_slice[1:] != group_slice[:-1]) | (rank[1:] % size == 0)
-    return np.cumsum(new) - 1
+    return runs(group_slice, size)
 
 
 def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray, start: np.ndarray,
