@@ -14,7 +14,7 @@ from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.stats import timed
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
-from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES
+from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES, VPL_LOBE_SAMPLES
 from lightslice_mi.lightslice.pipeline import (
     LightSliceResult,
     Settings,
@@ -57,6 +57,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         Prop("lobe_samples", int, LOBE_SAMPLES, "Pairs evaluated per gather-point lobe cone, drawn by a\n"
              "cheap estimate of their values (unbiased; see above); 0 = every pair, the exact sums.",
              0, 1 << 15),
+        Prop("vpl_lobe_samples", int, VPL_LOBE_SAMPLES, "Pairs evaluated per gather point among those\n"
+             "inside glossy VPLs' emission-lobe cones, drawn the same way (unbiased; see above); 0 =\n"
+             "every pair, the exact sums.", 0, 1 << 15),
         Prop("glossy_samples", int, 1, "Shadow rays per cluster of glossy gather points without a lobe\n"
              "cone: independent choices, averaged (see above).", 1, 64),
         Prop("glossy_candidates", int, 8, "Candidates per choice among which a glossy gather point picks\n"
@@ -99,17 +102,19 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     narrow lobe, the VPLs inside a cone K_i about its mirror direction are summed apart and LightSlice
     estimates the rest of the row (R's rows are masked by their gather point's cone, and a
     representative inside K_i contributes nothing). The same holds transposed for the gather points
-    inside the emission-lobe cone of a glossy VPL, whose pairs are summed exactly. A gather point tests
-    its cone against a list of candidate VPLs and gives each VPL inside a cheap estimate of its value
-    (intensity, its lobe's profile at the VPL's angle, geometry, no ray); ``lobe_samples`` of them are
-    drawn in proportion to it and traced, each weighted by the inverse of its probability (unbiased;
+    inside the emission-lobe cone of a glossy VPL. A gather point tests its cone against a list of
+    candidate VPLs and gives each VPL inside a cheap estimate of its value (intensity, its lobe's
+    profile at the VPL's angle, geometry, no ray); ``lobe_samples`` of them are drawn in proportion
+    to it and traced, each weighted by the inverse of its probability (unbiased;
     :mod:`~lightslice_mi.lightslice.cone_sampling`), and a cone of at most that many VPLs is summed
-    exactly. With ``lobe_samples = 0`` every pair is traced: the exact sums, which ``lobe_candidates``
-    can thin to a stratified subset of each list, every q-th candidate from a random first one, each
-    pair weighted q, and ``lobe_ring`` < 1 to the VPLs of the cone's inner half-angle (the lobe's
-    peak) and a coin per VPL outside it, weighted by its inverse. Glossy gather points whose
-    lobe is too wide for a cone choose, ``glossy_samples`` times per cluster, one VPL among
-    ``glossy_candidates`` drawn from the cluster, by their own unshadowed contribution (resampling);
+    exactly; ``vpl_lobe_samples`` likewise per gather point among the pairs inside VPL cones, by the
+    VPL's lobe instead of the gather point's. With ``lobe_samples = 0`` every pair is traced: the
+    exact sums, which ``lobe_candidates`` can thin to a stratified subset of each list, every q-th
+    candidate from a random first one, each pair weighted q, and ``lobe_ring`` < 1 to the VPLs of
+    the cone's inner half-angle (the lobe's peak) and a coin per VPL outside it, weighted by its
+    inverse. Glossy gather points whose lobe is too wide for a cone choose, ``glossy_samples`` times
+    per cluster, one VPL among ``glossy_candidates`` drawn from the cluster, by their own unshadowed
+    contribution (resampling);
     where a cluster is small, seen from the gather point, against the angle over which its BSDF
     varies there, the gather point takes one candidate, its own representative, instead.
     Lambertian scenes have none of these and render as without. The measurements behind each default
@@ -161,7 +166,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     def settings(self) -> Settings:
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
                         self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
-                        self.lobe_candidates, self.lobe_ring, self.glossy_compact, self.lobe_samples)
+                        self.lobe_candidates, self.lobe_ring, self.glossy_compact, self.lobe_samples,
+                        self.vpl_lobe_samples)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

@@ -192,6 +192,35 @@ def test_vpl_lobe_split_is_exact():
     assert pairs == int(dr.count(valid & only_vc(i, j))[0]) > 0
 
 
+
+def test_sampled_vpl_cone_sums_are_unbiased():
+    # S draws per gather point among the pairs inside VPL cones (cone_sampling.vpl_proxy): the same
+    # pairs as the exact sums (S as long as every list), unbiased over seeds, the same per seed.
+    A, sid, r = _matrix(load(STAIRCASE, 48, 27, 1), 12000)
+    cones, vc = lobe_cones(A.gp), vpl_lobe_cones(A)
+    v_start, v_cand = vpl_cone_candidates(A, vc, sid, r)
+    v_gid, v_gsl = point_groups(sid < r, sid)
+
+    def only_vc(i, j):
+        hit = in_vpl_cone(A, vc, i, j)
+        return hit & ~in_cone(A, cones, i, j, hit)
+
+    def sums(samples: int, seed: int = 0) -> tuple[np.ndarray, int]:
+        out = dr.zeros(mi.Spectrum, A.m)
+        rays = grouped_vpl_cone_sums(A, vc, v_gid, v_gsl, v_start, v_cand, out, only_vc, seed=seed,
+                                     samples=samples, cones=cones)
+        return np.asarray(out).sum(axis=0), rays
+
+    exact, all_pairs = sums(0)
+    covered, rays = sums(int(np.diff(v_start).max()))
+    assert rays == all_pairs > 0
+    np.testing.assert_allclose(covered, exact, rtol=1e-5, atol=1e-9)
+    draws = [sums(2, seed) for seed in range(32)]
+    assert max(p for _, p in draws) < 0.5 * all_pairs
+    _assert_unbiased(draws, exact, np.nonzero(sid < r)[0])
+    np.testing.assert_allclose(draws[5][0], sums(2, 5)[0], rtol=1e-6, atol=1e-9)
+
+
 def test_no_lobes_on_lambertian(cbox_path):
     _, integ = render(load(cbox_path, 24, 24, 1), {"type": "lightslice", "num_vpls": 500, "columns": 40})
     assert integ.last_stats["lobe_gather_points"] == 0 and integ.last_stats["lobe_elements"] == 0

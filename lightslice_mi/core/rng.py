@@ -39,6 +39,7 @@ class Stream(IntEnum):
     LOBE_SUBSET = 0x10BE  # first candidate of each lobe cone's stratified subset
     LOBE_RING = 0x121C  # coins of the pairs in the outer ring of a lobe cone
     LOBE_SAMPLE = 0x5A3C  # draws of a lobe cone's pairs by their proxy
+    VPL_LOBE_SAMPLE = 0x5A3D  # the same for the gather points inside VPLs' emission cones
 
 
 #: Particle batches per render (the streams PARTICLES .. PARTICLES + PARTICLE_BATCHES - 1).

@@ -19,6 +19,11 @@ which is unbiased wherever a(i, j) > 0 for every j with A(i, j) != 0 (every fact
 zero, except Y(I_j), which is zero only where A is). A cone with at most S pairs is summed exactly.
 What the proxy misses (visibility, the VPL's own BSDF, texture) only adds variance.
 
+The pairs inside VPLs' emission cones (gather point i in the cone of a glossy VPL j, not in K_i) are
+drawn the same way, ``vpl_lobe_samples`` per gather point over all its such pairs, by the transposed
+proxy (:func:`vpl_proxy`), where the VPL's lobe F_j takes the place of F_i and the gather point's
+cosine that of the emitter's.
+
 No pair is stored: one lane per gather point walks its candidate list for the total and the cone's
 size, keeping the running sum at every ``CHECKPOINT``-th candidate (:func:`cone_totals`); then one
 lane per draw bisects those checkpoints for its target and walks at most ``CHECKPOINT`` candidates
@@ -29,7 +34,7 @@ bytes per candidate tested, not per pair, and the draws do not depend on how the
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from collections.abc import Callable
 
 import drjit as dr
 import mitsuba as mi
@@ -50,6 +55,9 @@ COS_FLOOR = 1e-3
 #: Draws per cone by default (the ``lightslice`` plugin's ``lobe_samples``; docs/design.md, "Sampled
 #: cone sums").
 LOBE_SAMPLES = 256
+#: Draws per gather point over the pairs inside VPLs' emission cones by default (the plugin's
+#: ``vpl_lobe_samples``; docs/design.md, "Sampled VPL-cone sums").
+VPL_LOBE_SAMPLES = 32
 #: Bits of a draw's index in its random key (S < 2^16).
 DRAW_BITS = 16
 #: Candidates between two checkpoints of a cone's running sum (:func:`cone_totals`), a power of 2.
@@ -74,41 +82,81 @@ def lobe_factor(angles: tuple[float, ...], profile: list[mi.Float], smooth: mi.F
     return dr.maximum(smooth + e, LOBE_FLOOR * (smooth + profile[0]))
 
 
-class ConeSide(NamedTuple):
-    """Gather point i's side of the proxy a(i, j), gathered once per gather point."""
-
-    x: mi.Point3f
-    axis: mi.Vector3f
-    cos: mi.Float
-    profile: list[mi.Float]
-    smooth: mi.Float
+#: A gather point's proxy over candidates j: (whether the pair (i, j) is in the cone, a(i, j)).
+Proxy = Callable[[mi.UInt32], tuple[mi.Bool, mi.Float]]
+#: Gather points i -> their :data:`Proxy` (i's side gathered once, outside the walks' loops).
+ProxyFor = Callable[[mi.UInt32], Proxy]
 
 
-def cone_side(A: TransportMatrix, cones: LobeCones, i: mi.UInt32) -> ConeSide:
-    """Gather point i's position, cone K_i and lobe profile."""
-    return ConeSide(dr.gather(mi.Point3f, A.gp.si.p, i), dr.gather(mi.Vector3f, cones.axis, i),
-                    dr.gather(mi.Float, cones.cos, i), [dr.gather(mi.Float, a, i) for a in cones.profile],
-                    dr.gather(mi.Float, cones.smooth, i))
-
-
-def pair_proxy(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lum: mi.Float,
-               j: mi.UInt32) -> tuple[mi.Bool, mi.Float]:
-    """Whether VPL j lies in K_i (as :func:`~lightslice_mi.lightslice.lobes.in_cone`) and a(i, j) of
-    the module docstring (symbolic), for gather point i's ``side``; ``lum`` = Y(I_j) per VPL."""
+def gp_proxy(A: TransportMatrix, cones: LobeCones, lum: mi.Float) -> ProxyFor:
+    """a(i, j) of the module docstring for the gather-point cones K_i; ``lum`` = Y(I_j) per VPL."""
+    angles = (0.0, *LOBE_ANGLES)
     vp = A.vpls
-    p = dr.gather(mi.Point3f, vp.p, j)
-    nv = dr.gather(mi.Vector3f, vp.n, j)
-    kind = dr.gather(mi.UInt32, vp.kind, j)
-    is_dir = kind == VPLKind.DIRECTIONAL
-    d = p - side.x
-    dist2 = dr.squared_norm(d)
-    w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
-    cos_a = dr.dot(w, side.axis)
-    f = lobe_factor(angles, side.profile, side.smooth, cos_a)
-    geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, A.d_min * A.d_min)))
-    cos_l = -dr.dot(nv, w)
-    cos_e = dr.select(kind == VPLKind.SURFACE, cos_l, dr.select(kind == VPLKind.INDIRECT, dr.abs(cos_l), 1.0))
-    return cos_a >= side.cos, dr.gather(mi.Float, lum, j) * f * geom * dr.maximum(cos_e, COS_FLOOR)
+
+    def proxy_for(i: mi.UInt32) -> Proxy:
+        x, axis = dr.gather(mi.Point3f, A.gp.si.p, i), dr.gather(mi.Vector3f, cones.axis, i)
+        cos_c = dr.gather(mi.Float, cones.cos, i)
+        profile = [dr.gather(mi.Float, a, i) for a in cones.profile]
+        smooth = dr.gather(mi.Float, cones.smooth, i)
+
+        def proxy(j: mi.UInt32) -> tuple[mi.Bool, mi.Float]:
+            p = dr.gather(mi.Point3f, vp.p, j)
+            nv = dr.gather(mi.Vector3f, vp.n, j)
+            kind = dr.gather(mi.UInt32, vp.kind, j)
+            is_dir = kind == VPLKind.DIRECTIONAL
+            d = p - x
+            dist2 = dr.squared_norm(d)
+            w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
+            cos_a = dr.dot(w, axis)
+            f = lobe_factor(angles, profile, smooth, cos_a)
+            geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, A.d_min * A.d_min)))
+            cos_l = -dr.dot(nv, w)
+            cos_e = dr.select(kind == VPLKind.SURFACE, cos_l,
+                              dr.select(kind == VPLKind.INDIRECT, dr.abs(cos_l), 1.0))
+            return cos_a >= cos_c, dr.gather(mi.Float, lum, j) * f * geom * dr.maximum(cos_e, COS_FLOOR)
+
+        return proxy
+
+    return proxy_for
+
+
+def vpl_proxy(A: TransportMatrix, vc: LobeCones, cones: LobeCones | None, lum: mi.Float) -> ProxyFor:
+    """The transposed proxy, for the pairs (i, j) with gather point i inside VPL j's emission cone
+    (and not in K_i, whose sum is the gather-point cones'):
+
+        a(i, j) = Y(I_j) F_j(angle(x_i - y_j, r_j)) G(i, j) cos_i
+
+    with F_j the VPL's lobe from its probe's profile and cos_i the gather point's cosine towards the
+    VPL, floored like the emitter's cosine of :func:`gp_proxy`. The cone tests are those of
+    :func:`~lightslice_mi.lightslice.lobes.in_vpl_cone` and
+    :func:`~lightslice_mi.lightslice.lobes.in_cone`, so the pairs are the ones the reconstruction
+    leaves out."""
+    angles = (0.0, *LOBE_ANGLES)
+    vp = A.vpls
+
+    def proxy_for(i: mi.UInt32) -> Proxy:
+        x, n = dr.gather(mi.Point3f, A.gp.si.p, i), mi.Vector3f(dr.gather(mi.Normal3f, A.gp.si.n, i))
+        if cones is not None:
+            axis_i, cos_i = dr.gather(mi.Vector3f, cones.axis, i), dr.gather(mi.Float, cones.cos, i)
+
+        def proxy(j: mi.UInt32) -> tuple[mi.Bool, mi.Float]:
+            y = dr.gather(mi.Point3f, vp.p, j)
+            axis = dr.gather(mi.Vector3f, vc.axis, j)
+            u = x - y
+            hit = dr.dot(u, axis) >= dr.gather(mi.Float, vc.cos, j) * dr.norm(u)
+            d = y - x
+            dist2 = dr.squared_norm(d)
+            w = d * dr.rsqrt(dr.maximum(dist2, 1e-30))
+            if cones is not None:
+                hit &= ~(dr.dot(w, axis_i) >= cos_i)
+            profile = [dr.gather(mi.Float, a, j) for a in vc.profile]
+            f = lobe_factor(angles, profile, dr.gather(mi.Float, vc.smooth, j), -dr.dot(w, axis))
+            geom = dr.rcp(dr.maximum(dist2, A.d_min * A.d_min))
+            return hit, dr.gather(mi.Float, lum, j) * f * geom * dr.maximum(dr.dot(n, w), COS_FLOOR)
+
+        return proxy
+
+    return proxy_for
 
 
 def vpl_luminance(A: TransportMatrix) -> mi.Float:
@@ -118,9 +166,8 @@ def vpl_luminance(A: TransportMatrix) -> mi.Float:
     return lum
 
 
-def cone_totals(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lum: mi.Float,
-                cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32, ck_first: mi.UInt32, ck_sum: mi.Float64,
-                ck_hits: mi.UInt32) -> tuple[mi.Float64, mi.UInt32]:
+def cone_totals(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32, ck_first: mi.UInt32,
+                ck_sum: mi.Float64, ck_hits: mi.UInt32) -> tuple[mi.Float64, mi.UInt32]:
     """Per gather point, sum_{j in K_i} a(i, j) and |K_i| over its candidates cand[first:last], in
     list order; the running sum and hit count before every ``CHECKPOINT``-th candidate go to
     ``ck_sum`` / ``ck_hits`` from ``ck_first`` on (:func:`cone_draws` starts its walks there)."""
@@ -131,7 +178,7 @@ def cone_totals(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], l
         pos = ck_first + (local >> CHECKPOINT_BITS)
         dr.scatter(ck_sum, total, pos, at)
         dr.scatter(ck_hits, count, pos, at)
-        hit, a = pair_proxy(A, side, angles, lum, dr.gather(mi.UInt32, cand, k))
+        hit, a = proxy(dr.gather(mi.UInt32, cand, k))
         return k + 1, dr.select(hit, total + mi.Float64(a), total), dr.select(hit, count + 1, count)
 
     width = dr.width(first)
@@ -140,8 +187,8 @@ def cone_totals(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], l
     return total, count
 
 
-def cone_draws(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lum: mi.Float, cand: mi.UInt32,
-               first: mi.UInt32, last: mi.UInt32, i: mi.UInt32, t: mi.UInt32, exact: mi.Bool,
+def cone_draws(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32, i: mi.UInt32,
+               t: mi.UInt32, exact: mi.Bool,
                scale: mi.Float64, ck_first: mi.UInt32, ck_count: mi.UInt32, ck_sum: mi.Float64,
                ck_hits: mi.UInt32, salt: int) -> tuple[mi.UInt32, mi.Float]:
     """Draw t of gather point i (one lane each; the per-gather-point arguments gathered per lane):
@@ -169,7 +216,7 @@ def cone_draws(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lu
 
     def walk(k, c, h, found, j_y, a_y):
         j = dr.gather(mi.UInt32, cand, k)
-        hit, a = pair_proxy(A, side, angles, lum, j)
+        hit, a = proxy(j)
         c_new = c + mi.Float64(a)
         here = hit & dr.select(exact, h == t, c_new > target)
         return (k + 1, dr.select(hit, c_new, c), dr.select(hit, h + 1, h), here,
@@ -185,21 +232,21 @@ def cone_draws(A: TransportMatrix, side: ConeSide, angles: tuple[float, ...], lu
     return j, dr.select(a > 0.0, weight, 0.0)
 
 
-def sample_cones(A: TransportMatrix, cones: LobeCones, group: np.ndarray, g_start: np.ndarray,
+def sample_cones(A: TransportMatrix, proxy_for: ProxyFor, group: np.ndarray, g_start: np.ndarray,
                  g_cand: np.ndarray, gids: np.ndarray, out: mi.Spectrum, samples: int, seed: int,
-                 stage: str = "lobes") -> int:
+                 stage: str = "lobes", stream: Stream = Stream.LOBE_SAMPLE) -> int:
     """Add each cone's estimated sum (module docstring) to ``out[i]`` for the cone gather points
     ``gids``, whose group ``group[i]`` has the candidates ``g_cand[g_start[k]:g_start[k + 1]]``
     (:func:`~lightslice_mi.lightslice.lobes.group_candidates`); returns the shadow rays traced.
+    ``proxy_for`` gives the cones and a(i, j) (:func:`gp_proxy`, :func:`vpl_proxy`), ``stream`` the
+    draws' random stream.
 
     No pair is stored: a lane per gather point walks its list once for the totals and checkpoints
     (:func:`cone_totals`; lanes by group, so neighbouring lanes read the same VPLs), then a lane per
     draw walks at most ``CHECKPOINT`` candidates from its checkpoint (:func:`cone_draws`)."""
     if len(gids) == 0 or len(g_cand) == 0:
         return 0
-    lum = vpl_luminance(A)
-    angles = (0.0, *LOBE_ANGLES)
-    salt = stream_key(seed, Stream.LOBE_SAMPLE)
+    key = stream_key(seed, stream)
     S = int(samples)
     grp = group[gids].astype(np.int64)
     order = np.argsort(grp, kind="stable")
@@ -212,8 +259,8 @@ def sample_cones(A: TransportMatrix, cones: LobeCones, group: np.ndarray, g_star
     old_block = set_llvm_block_size(LOOP_BLOCK)  # the lanes' loops differ in length: many small tasks
     try:
         for b0, b1 in checkpoint_launches(n_ck):
-            rays += _sample_launch(A, cones, angles, lum, cand, gids[b0:b1], g_start[grp[b0:b1]],
-                                   g_start[grp[b0:b1] + 1], n_ck[b0:b1], out, S, salt)
+            rays += _sample_launch(A, proxy_for, cand, gids[b0:b1], g_start[grp[b0:b1]],
+                                   g_start[grp[b0:b1] + 1], n_ck[b0:b1], out, S, key)
     finally:
         if old_block is not None:
             set_llvm_block_size(old_block)
@@ -235,17 +282,16 @@ def checkpoint_launches(n_ck: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def _sample_launch(A: TransportMatrix, cones: LobeCones, angles: tuple[float, ...], lum: mi.Float,
-                   cand: mi.UInt32, gids: np.ndarray, first_np: np.ndarray, last_np: np.ndarray,
-                   n_ck: np.ndarray, out: mi.Spectrum, S: int, salt: int) -> int:
+def _sample_launch(A: TransportMatrix, proxy_for: ProxyFor, cand: mi.UInt32, gids: np.ndarray,
+                   first_np: np.ndarray, last_np: np.ndarray, n_ck: np.ndarray, out: mi.Spectrum, S: int,
+                   salt: int) -> int:
     """:func:`sample_cones` for one launch of gather points; returns the shadow rays traced."""
     i = mi.UInt32(gids.astype(np.uint32))
     first, last = mi.UInt32(first_np.astype(np.uint32)), mi.UInt32(last_np.astype(np.uint32))
     ck0 = np.concatenate([[0], np.cumsum(n_ck)[:-1]])
     ck_first = mi.UInt32(ck0.astype(np.uint32))
     ck_sum, ck_hits = dr.zeros(mi.Float64, int(n_ck.sum())), dr.zeros(mi.UInt32, int(n_ck.sum()))
-    total, count = cone_totals(A, cone_side(A, cones, i), angles, lum, cand, first, last, ck_first, ck_sum,
-                               ck_hits)
+    total, count = cone_totals(proxy_for(i), cand, first, last, ck_first, ck_sum, ck_hits)
     dr.eval(total, count, ck_sum, ck_hits)
     count_np = np.asarray(count).astype(np.int64)
     draws = np.where(count_np <= S, count_np, S)
@@ -260,8 +306,8 @@ def _sample_launch(A: TransportMatrix, cones: LobeCones, angles: tuple[float, ..
     scale = dr.gather(mi.Float64, total, g) * (1.0 / S)
     ck_count = mi.UInt32(n_ck.astype(np.uint32))
     f_g, l_g, c0_g, cn_g = (dr.gather(mi.UInt32, v, g) for v in (first, last, ck_first, ck_count))
-    j, weight = cone_draws(A, cone_side(A, cones, ii), angles, lum, cand, f_g, l_g, ii, t, exact, scale, c0_g,
-                           cn_g, ck_sum, ck_hits, salt)
+    j, weight = cone_draws(proxy_for(ii), cand, f_g, l_g, ii, t, exact, scale, c0_g, cn_g, ck_sum, ck_hits,
+                           salt)
     dr.eval(j, weight)
     value = A.element(ii, j, weight > 0.0) * weight
     dr.scatter_reduce(dr.ReduceOp.Add, out, dr.select(dr.isfinite(value), value, 0.0), ii)

@@ -33,8 +33,9 @@ norms), and a representative inside K_i contributes nothing. Both parts are unbi
    inside it (a wall or riser facing the floor's reflection) see a spike the slice's other rows do not.
    :func:`vpl_lobe_cones` runs the same probe on INDIRECT VPLs (importance mode),
    :func:`vpl_cone_candidates` keeps per slice the VPLs whose cone can reach the slice's bounding
-   sphere, and the pairs (i, j) with i in VPL j's cone are summed exactly and masked like K_i (a pair
-   in both cones is counted once, with the gather point's cone).
+   sphere, and the pairs (i, j) with i in VPL j's cone are summed (exactly, or from draws per gather
+   point: :func:`~lightslice_mi.lightslice.cone_sampling.vpl_proxy`) and masked like K_i (a pair in
+   both cones is counted once, with the gather point's cone).
 5. :func:`glossy_without_cone`: the glossy gather points left without a cone, which choose their
    representatives by their own lobe (:mod:`lightslice_mi.lightslice.resampling`).
 """
@@ -112,8 +113,9 @@ def vpl_lobe_cones(A: TransportMatrix) -> LobeCones:
     """The same probe for INDIRECT VPLs (importance mode): the cone of a glossy VPL's emission lobe."""
     vp = A.vpls
     active = (vp.kind == VPLKind.INDIRECT) & ~vp.lambert
-    axis, cos_c, _, _ = _probe(vp.si, vp.bsdf, active, mi.BSDFContext(mi.TransportMode.Importance))
-    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]))
+    axis, cos_c, profile, smooth = _probe(vp.si, vp.bsdf, active, mi.BSDFContext(mi.TransportMode.Importance))
+    return LobeCones(axis=axis, cos=cos_c, count=int(dr.count(cos_c < 1.5)[0]), profile=profile,
+                     smooth=smooth)
 
 
 def mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
@@ -516,6 +518,7 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
     sup_bounds = _cone_bounds(A, cones, has, sup[group_id[has]], n_sup)
     if samples > 0:
         from lightslice_mi.lightslice import cone_sampling  # it builds on this module
+        proxy_for = cone_sampling.gp_proxy(A, cones, cone_sampling.vpl_luminance(A))
     pairs = 0
     for b0, b1, gids, local in group_batches(group_id, group_slice, start):
         s0, s1 = int(sup[b0]), int(sup[b1 - 1]) + 1
@@ -525,8 +528,8 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
                                            s_cand)
         del s_start, s_cand
         if samples > 0:
-            pairs += cone_sampling.sample_cones(A, cones, local, g_start, g_cand, gids, out, samples, seed,
-                                                stage)
+            pairs += cone_sampling.sample_cones(A, proxy_for, local, g_start, g_cand, gids, out, samples,
+                                                seed, stage)
         else:
             pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids, budget=budget,
                                seed=seed, ring=ring)
@@ -536,21 +539,32 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
 
 def grouped_vpl_cone_sums(A: TransportMatrix, vc: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
                           start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, pred,
-                          stage: str = "vpl_lobes", budget: int = 0, seed: int = 0) -> int:
+                          stage: str = "vpl_lobes", budget: int = 0, seed: int = 0, samples: int = 0,
+                          cones: LobeCones | None = None) -> int:
     """The pairs inside VPL cones (``pred``, as in :func:`cone_sums`) summed over the groups of
     :func:`point_groups`, each group tested against the VPLs whose cone can reach it
-    (:func:`vpl_group_candidates`); returns the pair count."""
+    (:func:`vpl_group_candidates`); returns the pair count. ``samples`` > 0 estimates each gather
+    point's sum over them from that many draws instead, by the transposed proxy
+    (:func:`~lightslice_mi.lightslice.cone_sampling.vpl_proxy`; ``cones``: the gather points' own,
+    whose pairs ``pred`` leaves out)."""
     count = len(group_slice)
     if count == 0 or len(cand) == 0:
         return 0
     has = group_id < count
     spheres = _spheres(np.asarray(A.gp.si.p, np.float64).T[has], group_id[has], count)
+    if samples > 0:
+        from lightslice_mi.lightslice import cone_sampling  # it builds on this module
+        proxy_for = cone_sampling.vpl_proxy(A, vc, cones, cone_sampling.vpl_luminance(A))
     pairs = 0
     for b0, b1, gids, local in group_batches(group_id, group_slice, start):
         g_start, g_cand = vpl_group_candidates(A, vc, tuple(v[b0:b1] for v in spheres), group_slice[b0:b1],
                                                start, cand)
-        pairs += cone_sums(A, vc, local, g_start, g_cand, out, stage, pred=pred, gids=gids, budget=budget,
-                           seed=seed, salt=1)
+        if samples > 0:
+            pairs += cone_sampling.sample_cones(A, proxy_for, local, g_start, g_cand, gids, out, samples,
+                                                seed, stage, Stream.VPL_LOBE_SAMPLE)
+        else:
+            pairs += cone_sums(A, vc, local, g_start, g_cand, out, stage, pred=pred, gids=gids, budget=budget,
+                               seed=seed, salt=1)
         del g_start, g_cand
     return pairs
 

@@ -24,7 +24,7 @@ from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.kernel import PairFn, TransportMatrix, coherent_order
 from lightslice_mi.core.stats import timed
 from lightslice_mi.lightslice.clustering import column_norms, initial_clusters
-from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES
+from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES, VPL_LOBE_SAMPLES
 from lightslice_mi.lightslice.lobes import (
     LobeCones,
     cone_candidates,
@@ -101,6 +101,8 @@ class LobeSplit:
     #: pairs evaluated per gather-point cone, drawn by their estimated value
     #: (:mod:`~lightslice_mi.lightslice.cone_sampling`; 0 = all: the exact sums)
     samples: int = 0
+    #: the same per gather point for the pairs inside VPL cones
+    vpl_samples: int = 0
 
     def in_vpl_cone(self, A: TransportMatrix):
         vc = self.vpl_cones
@@ -158,7 +160,7 @@ def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: 
 
 
 def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float = 1.0,
-               samples: int = 0) -> LobeSplit | None:
+               samples: int = 0, vpl_samples: int = 0) -> LobeSplit | None:
     """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`) of gather points and of VPLs, with
     each slice's candidate VPLs (a slice's lists depend on its own gather points only); None where the
     scene has no such lobes."""
@@ -169,7 +171,7 @@ def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float 
         return None
     r = slices.count
     split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64), budget=budget, ring=ring,
-                      samples=samples)
+                      samples=samples, vpl_samples=vpl_samples)
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
         split.group_id, split.group_slice = cone_groups(cones, split.slice_ids, r)
@@ -180,10 +182,10 @@ def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float 
 
 
 def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced, budget: int = 0, ring: float = 1.0,
-                samples: int = 0) -> tuple[Reduced, LobeSplit | None]:
+                samples: int = 0, vpl_samples: int = 0) -> tuple[Reduced, LobeSplit | None]:
     """:func:`lobe_lists`, and R without the VPLs in each row's gather-point cone or whose VPL cone
     holds it."""
-    split = lobe_lists(A, slices, budget, ring, samples)
+    split = lobe_lists(A, slices, budget, ring, samples, vpl_samples)
     if split is None:
         return reduced, None
     reps_np = np.asarray(reduced.reps).astype(np.int64)
@@ -292,7 +294,8 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
         with timed(times, "vpl_lobes"):
             lobe_pairs += grouped_vpl_cone_sums(A, lobes.vpl_cones, lobes.v_group_id, lobes.v_group_slice,
                                                 lobes.v_start, lobes.v_cand, estimate, only_vc,
-                                                budget=lobes.budget, seed=seed)
+                                                budget=lobes.budget, seed=seed, samples=lobes.vpl_samples,
+                                                cones=cones)
     if res.active and c_max > 0:
         # the resampled gather points have no cone of their own (glossy_without_cone); a chosen VPL
         # whose cone holds the gather point is dropped after the choice, the pair being summed above
@@ -319,6 +322,7 @@ class Settings:
     lobe_ring: float = 1.0
     glossy_compact: float = COMPACT
     lobe_samples: int = LOBE_SAMPLES
+    vpl_lobe_samples: int = VPL_LOBE_SAMPLES
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
@@ -365,7 +369,7 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
     with timed(times, "lobe_setup", A.progress):
         if settings.lobes:
             reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates, settings.lobe_ring,
-                                         settings.lobe_samples)
+                                         settings.lobe_samples, settings.vpl_lobe_samples)
     with timed(times, "initial_clustering", A.progress):
         initial = cluster_columns(reduced.R, int(round(settings.initial_fraction * settings.columns)), seed)
     # glossy gather points without a lobe cone resample K choices of M candidates per cluster
@@ -444,7 +448,8 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     lobes = None
     with timed(times, "lobe_setup"):
         if settings.lobes:
-            lobes = lobe_lists(A, slices, settings.lobe_candidates, settings.lobe_ring, settings.lobe_samples)
+            lobes = lobe_lists(A, slices, settings.lobe_candidates, settings.lobe_ring, settings.lobe_samples,
+                               settings.vpl_lobe_samples)
     glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
     res = settings.resampling(glossy)  # decided on the whole frame's gather points, as stage 3 does
     glossy = glossy[local[glossy] != INVALID_SLICE]
