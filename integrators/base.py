@@ -213,7 +213,7 @@ class ManyLightsIntegrator(ADIntegrator):
             release_memory()
             times["vpl_importance"] = selection.seconds
         A = TransportMatrix(scene, gp, vpls, self.clamp, self.max_depth)
-        A.progress = progress.update
+        A.progress = progress
         return FrameMatrix(gp, vpls, A, region, useful, spp)
 
     def render(self, scene: mi.Scene, sensor: int | mi.Sensor = 0, seed: int = 0, spp: int = 0,

@@ -16,6 +16,7 @@ from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES, VPL_LOBE_SAMPLES
 from lightslice_mi.lightslice.pipeline import (
+    GLOSSY_STAGES,
     LightSliceResult,
     Settings,
     global_stages,
@@ -135,7 +136,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
 
     plugin_name = "lightslice"
     STAGES = {"slicing": 0.5, "slice_sampling": 2.0, "lobe_setup": 0.5, "initial_clustering": 0.5,
-              "refinement": 2.0, "reconstruction": 8.0}
+              "refinement": 2.0, "reconstruction": 8.0, **GLOSSY_STAGES}
 
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)

@@ -9,10 +9,12 @@ Three modes, chosen when a render starts:
   of hundreds of carriage-return updates.
 
 The overall fraction counts the stages already finished (each stage a share of the work given by the
-integrator's stage list, equal shares otherwise) plus the current stage's fraction. The estimate of
-the time left extrapolates the current stage from its own rate and adds the stages still to come at
-the mean time per stage so far. Updates are throttled, so reporting never costs measurable time.
-:func:`set_quiet` silences everything (CLI ``--quiet``).
+integrator's stage list, equal shares otherwise) plus the current stage's fraction. A listed stage
+that a render turns out not to need (e.g. the glossy stages of a Lambertian scene) is dropped with
+:meth:`Progress.skip` as soon as that is known, so the fraction ends at 100 % and never steps back.
+The estimate of the time left extrapolates the current stage from its own rate and adds the stages
+still to come at the mean time per stage so far. Updates are throttled, so reporting never costs
+measurable time. :func:`set_quiet` silences everything (CLI ``--quiet``).
 """
 
 from __future__ import annotations
@@ -117,7 +119,17 @@ class Progress:
             left += (now - self.start) / done_w * later
         return left
 
+    def skip(self, stages: Sequence[str]) -> None:
+        """Drop listed stages that this render will not run (before they start)."""
+        seen = {s for s, _ in self._finished} | {self._stage}
+        for s in stages:
+            if s not in seen:
+                self.weights.pop(s, None)
+
     # -- display -------------------------------------------------------------------------------
+    def __call__(self, stage: str, fraction: float) -> None:
+        self.update(stage, fraction)
+
     def update(self, stage: str, fraction: float) -> None:
         if self.mode == "quiet":
             return

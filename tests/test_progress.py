@@ -39,3 +39,21 @@ def test_quiet_prints_nothing(capsys, monkeypatch):
     p.update("a", 0.5)
     p.done()
     assert capsys.readouterr().out == ""
+
+
+def test_skipped_stages_keep_the_fraction_monotone(monkeypatch):
+    # a listed stage the render does not run (LightSlice's glossy stages on a Lambertian scene) is
+    # dropped when that is known: the fraction reaches 100 % at the end and never steps back
+    monkeypatch.setattr(P, "display_mode", lambda: "lines")
+    p = P.Progress("x", {"a": 1.0, "b": 1.0, "glossy": 2.0}, delay=0.0)
+    p.update("a", 1.0)
+    before = p.overall(1.0)
+    p.skip(["glossy", "a"])  # a stage already run stays counted
+    assert p.overall(1.0) >= before
+    p.update("b", 1.0)
+    assert p.overall(1.0) == 1.0
+    # a stage that was not listed at all still gets a share, at the cost of a step back
+    q = P.Progress("x", {"a": 1.0}, delay=0.0)
+    q.update("a", 1.0)
+    q.update("unlisted", 0.0)
+    assert q.overall(0.0) < 1.0

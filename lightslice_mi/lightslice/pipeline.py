@@ -75,6 +75,11 @@ class GlobalClusters:
     count: int
 
 
+#: Progress shares of the stages that run only where the frame has glossy gather points or VPLs
+#: (:class:`~lightslice_mi.progress.Progress`; reconstruction: 8).
+GLOSSY_STAGES = {"lobes": 4.0, "vpl_lobes": 1.0, "glossy_resampling": 4.0}
+
+
 @dataclass
 class LobeSplit:
     """Near-specular cones of gather points (``cones``) and of VPLs (``vpl_cones``), with the candidate
@@ -282,7 +287,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
             else dr.zeros(mi.Spectrum, gp.m)
     lobe_pairs = 0
     if cones is not None:
-        with timed(times, "lobes"):
+        with timed(times, "lobes", A.progress):
             lobe_pairs = grouped_cone_sums(A, cones, lobes.group_id, lobes.group_slice, lobes.c_start,
                                            lobes.cand, estimate, budget=lobes.budget, seed=seed,
                                            ring=lobes.ring, samples=lobes.samples)
@@ -291,7 +296,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
             hit = in_vc(i, j)
             return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
 
-        with timed(times, "vpl_lobes"):
+        with timed(times, "vpl_lobes", A.progress):
             lobe_pairs += grouped_vpl_cone_sums(A, lobes.vpl_cones, lobes.v_group_id, lobes.v_group_slice,
                                                 lobes.v_start, lobes.v_cand, estimate, only_vc,
                                                 budget=lobes.budget, seed=seed, samples=lobes.vpl_samples,
@@ -374,7 +379,14 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
         initial = cluster_columns(reduced.R, int(round(settings.initial_fraction * settings.columns)), seed)
     # glossy gather points without a lobe cone resample K choices of M candidates per cluster
     glossy = glossy_without_cone(A.gp, lobes.cones if lobes is not None else None)
-    return GlobalStages(slices, max_size, reduced, lobes, initial, glossy, settings.resampling(glossy))
+    res = settings.resampling(glossy)
+    skip = getattr(A.progress, "skip", None)
+    if skip is not None:
+        runs = {"lobes": lobes is not None and lobes.cones is not None,
+                "vpl_lobes": lobes is not None and lobes.vpl_cones is not None,
+                "glossy_resampling": res.active}
+        skip([s for s in GLOSSY_STAGES if not runs[s]])
+    return GlobalStages(slices, max_size, reduced, lobes, initial, glossy, res)
 
 
 def slice_stages(A: TransportMatrix, g: GlobalStages, settings: Settings, seed: int,
