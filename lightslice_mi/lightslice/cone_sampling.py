@@ -46,7 +46,7 @@ from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
-from lightslice_mi.lightslice.lobes import LOBE_ANGLES, LobeCones
+from lightslice_mi.lightslice.lobes import LOBE_ANGLES, LobeCones, inside_vpl_cone, vpl_direction
 
 #: Least lobe factor F_i, as a fraction of its peak: a floor against a profile that undershoots.
 LOBE_FLOOR = 1e-3
@@ -104,9 +104,7 @@ def gp_proxy(A: TransportMatrix, cones: LobeCones, lum: mi.Float) -> ProxyFor:
             nv = dr.gather(mi.Vector3f, vp.n, j)
             kind = dr.gather(mi.UInt32, vp.kind, j)
             is_dir = kind == VPLKind.DIRECTIONAL
-            d = p - x
-            dist2 = dr.squared_norm(d)
-            w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
+            w, dist2 = vpl_direction(x, p, nv, is_dir)
             cos_a = dr.dot(w, axis)
             f = lobe_factor(angles, profile, smooth, cos_a)
             geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, A.d_min * A.d_min)))
@@ -128,9 +126,8 @@ def vpl_proxy(A: TransportMatrix, vc: LobeCones, cones: LobeCones | None, lum: m
 
     with F_j the VPL's lobe from its probe's profile and cos_i the gather point's cosine towards the
     VPL, floored like the emitter's cosine of :func:`gp_proxy`. The cone tests are those of
-    :func:`~lightslice_mi.lightslice.lobes.in_vpl_cone` and
-    :func:`~lightslice_mi.lightslice.lobes.in_cone`, so the pairs are the ones the reconstruction
-    leaves out."""
+    :func:`~lightslice_mi.lightslice.lobes.only_vpl_cone` (the same arithmetic), so the pairs are the
+    ones the reconstruction leaves out."""
     angles = (0.0, *LOBE_ANGLES)
     vp = A.vpls
 
@@ -142,11 +139,8 @@ def vpl_proxy(A: TransportMatrix, vc: LobeCones, cones: LobeCones | None, lum: m
         def proxy(j: mi.UInt32) -> tuple[mi.Bool, mi.Float]:
             y = dr.gather(mi.Point3f, vp.p, j)
             axis = dr.gather(mi.Vector3f, vc.axis, j)
-            u = x - y
-            hit = dr.dot(u, axis) >= dr.gather(mi.Float, vc.cos, j) * dr.norm(u)
-            d = y - x
-            dist2 = dr.squared_norm(d)
-            w = d * dr.rsqrt(dr.maximum(dist2, 1e-30))
+            hit = inside_vpl_cone(x - y, axis, dr.gather(mi.Float, vc.cos, j))
+            w, dist2 = vpl_direction(x, y)
             if cones is not None:
                 hit &= ~(dr.dot(w, axis_i) >= cos_i)
             profile = [dr.gather(mi.Float, a, j) for a in vc.profile]
@@ -188,9 +182,8 @@ def cone_totals(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32
 
 
 def cone_draws(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32, i: mi.UInt32,
-               t: mi.UInt32, exact: mi.Bool,
-               scale: mi.Float64, ck_first: mi.UInt32, ck_count: mi.UInt32, ck_sum: mi.Float64,
-               ck_hits: mi.UInt32, salt: int) -> tuple[mi.UInt32, mi.Float]:
+               t: mi.UInt32, exact: mi.Bool, scale: mi.Float64, ck_first: mi.UInt32, ck_count: mi.UInt32,
+               ck_sum: mi.Float64, ck_hits: mi.UInt32, salt: int) -> tuple[mi.UInt32, mi.Float]:
     """Draw t of gather point i (one lane each; the per-gather-point arguments gathered per lane):
     ``(j, weight)``. Where its cone has at most S pairs (``exact``) the t-th pair with weight 1, else
     the pair where the running sum of a(i, .) first exceeds the target (t + u_t) ``scale`` (``scale``

@@ -174,6 +174,22 @@ def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
     return axis, cos_c, tuple(profile), smooth
 
 
+def vpl_direction(x: mi.Point3f, p: mi.Point3f, nv: mi.Vector3f | None = None,
+                  is_dir: mi.Bool | None = None) -> tuple[mi.Vector3f, mi.Float]:
+    """The unit direction from x towards the VPL at p as in A's element (``nv`` where ``is_dir``: a
+    directional VPL), and the squared distance. Every cone test and proxy takes it from here, so that
+    they agree on which pairs a cone holds."""
+    d = p - x
+    dist2 = dr.squared_norm(d)
+    w = d * dr.rsqrt(dr.maximum(dist2, 1e-30))
+    return (w if is_dir is None else dr.select(is_dir, nv, w)), dist2
+
+
+def inside_vpl_cone(u: mi.Vector3f, axis: mi.Vector3f, cos_c: mi.Float) -> mi.Bool:
+    """Whether the offset u = x - y_j of a gather point from VPL j lies in its cone (axis, cos_c)."""
+    return dr.dot(u, axis) >= cos_c * dr.norm(u)
+
+
 def cone_cosine(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
                 active: mi.Bool | bool = True) -> mi.Float:
     """cos of the angle between VPL j's direction from gather point i (as in A's element) and the
@@ -184,9 +200,7 @@ def cone_cosine(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32
     p = dr.gather(mi.Point3f, vp.p, j, active)
     nv = dr.gather(mi.Vector3f, vp.n, j, active)
     is_dir = dr.gather(mi.UInt32, vp.kind, j, active) == VPLKind.DIRECTIONAL
-    d = p - x
-    w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dr.squared_norm(d), 1e-30)))
-    return dr.dot(w, axis)
+    return dr.dot(vpl_direction(x, p, nv, is_dir)[0], axis)
 
 
 def in_cone(A: TransportMatrix, cones: LobeCones, i: mi.UInt32, j: mi.UInt32,
@@ -203,8 +217,18 @@ def in_vpl_cone(A: TransportMatrix, vc: LobeCones, i: mi.UInt32, j: mi.UInt32,
     y = dr.gather(mi.Point3f, A.vpls.p, j, active)
     axis = dr.gather(mi.Vector3f, vc.axis, j, active)
     cos_c = dr.gather(mi.Float, vc.cos, j, active)
-    u = x - y
-    return mi.Bool(active) & (dr.dot(u, axis) >= cos_c * dr.norm(u))
+    return mi.Bool(active) & inside_vpl_cone(x - y, axis, cos_c)
+
+
+def only_vpl_cone(A: TransportMatrix, vc: LobeCones, cones: LobeCones | None):
+    """(i, j) -> whether gather point i lies in VPL j's cone and VPL j not in K_i: the pairs the VPL
+    cones sum (a pair in both cones is the gather point's)."""
+
+    def pred(i: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+        hit = in_vpl_cone(A, vc, i, j)
+        return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
+
+    return pred
 
 
 def _spheres(x: np.ndarray, sid: np.ndarray, num_slices: int) -> tuple[np.ndarray, np.ndarray]:

@@ -36,6 +36,7 @@ from lightslice_mi.lightslice.lobes import (
     in_vpl_cone,
     lobe_cones,
     mask_rows,
+    only_vpl_cone,
     point_groups,
     vpl_cone_candidates,
     vpl_lobe_cones,
@@ -292,13 +293,10 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
                                            lobes.cand, estimate, budget=lobes.budget, seed=seed,
                                            ring=lobes.ring, samples=lobes.samples)
     if in_vc is not None:
-        def only_vc(i, j):
-            hit = in_vc(i, j)
-            return hit & ~in_cone(A, cones, i, j, hit) if cones is not None else hit
-
         with timed(times, "vpl_lobes", A.progress):
             lobe_pairs += grouped_vpl_cone_sums(A, lobes.vpl_cones, lobes.v_group_id, lobes.v_group_slice,
-                                                lobes.v_start, lobes.v_cand, estimate, only_vc,
+                                                lobes.v_start, lobes.v_cand, estimate,
+                                                only_vpl_cone(A, lobes.vpl_cones, cones),
                                                 budget=lobes.budget, seed=seed, samples=lobes.vpl_samples,
                                                 cones=cones)
     if res.active and c_max > 0:
