@@ -14,7 +14,8 @@ reconstruction's pairs (each gather point and its slice's representatives) throu
 and as bare shadow rays (``accumulate(..., raw=True)``; in a scene with glass also as bare rays with
 their queries through the glass, ``raw="glass"``), once in the coherent row order the integrator
 uses and once in image order; and slice sampling's full rows (``rows_tensor``) against bare rays on the
-same rows. ``--every N`` keeps the reconstruction's pairs of every N-th slice (HD frames: both rates
+same rows, and those rows' elements without their shadow rays (what an element costs beyond its
+ray). ``--every N`` keeps the reconstruction's pairs of every N-th slice (HD frames: both rates
 on a sample of the slices). Writes ``results/<name>.md`` / ``.json``.
 """
 
@@ -148,14 +149,27 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int, every: 
                     "ratio": secs[True] / secs[False], **glass})
     reps = last.reduced.reps
     n_el = dr.width(reps) * A.n
-    A.rows_tensor(dr.gather(mi.UInt32, reps, dr.arange(mi.UInt32, 2)))
+    few = dr.gather(mi.UInt32, reps, dr.arange(mi.UInt32, 2))
+    A.rows_tensor(few)
     raw_ray_test(A, np.asarray(reps)[:2])
+    shading_only(A, few)
     t_el = _timed(lambda: A.rows_tensor(reps))
     _, t_raw = raw_ray_test(A, np.asarray(reps))
+    t_shade = _timed(lambda: shading_only(A, reps))
     out.append({**base, "stage": "slice sampling", "order": "row by row, VPLs on a Morton curve",
                 "pairs": n_el, "element_M_s": n_el / t_el / 1e6, "raw_M_s": n_el / t_raw / 1e6,
-                "ratio": t_raw / t_el})
+                "ratio": t_raw / t_el, "shading_M_s": n_el / t_shade / 1e6,
+                "sum_share": (t_raw + t_shade) / t_el})
     return out
+
+
+def shading_only(A: TransportMatrix, row_idx: mi.UInt32) -> None:
+    """The elements of :meth:`TransportMatrix.rows_tensor` over the same tiles without their shadow
+    rays (V = 1): what an element costs beyond its ray."""
+    for _, i, j, _ in A._full_row_tiles(row_idx):
+        value = A.element(i, j, True, visibility=False)
+        dr.eval(value)
+        del value
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -182,10 +196,12 @@ def main(argv: list[str] | None = None) -> None:
                 ("stage", "stage"), ("order", "row order"), ("pairs", "pairs"),
                 ("element_M_s", "element kernel (M/s)"), ("raw_M_s", "bare shadow rays (M/s)"),
                 ("ratio", "element / raw rate"), ("glass_M_s", "bare rays through glass (M/s)"),
-                ("ratio_glass", "element / through-glass rate")]
+                ("ratio_glass", "element / through-glass rate"),
+                ("shading_M_s", "elements without their rays (M/s)"),
+                ("sum_share", "(bare rays + elements without rays) / element time")]
         for r in rows:  # slice sampling, scenes without glass
-            r.setdefault("glass_M_s", None)
-            r.setdefault("ratio_glass", None)
+            for key in ("glass_M_s", "ratio_glass", "shading_M_s", "sum_share"):
+                r.setdefault(key, None)
         table = md_table(rows, cols)
         print(table)
         write_results(args.name, {"rows": rows, "every": args.every},
