@@ -35,6 +35,8 @@ from lightslice_mi.progress import set_quiet
 SETTINGS = {
     "resample (default)": {},
     "resample every cluster": {"glossy_compact": 0.0},
+    "shared candidates": {"glossy_defensive": 0.0},
+    "defensive 0.25": {"glossy_defensive": 0.25},
     "average K=4": {"glossy_samples": 4, "glossy_candidates": 1},
     "shared (paper)": {"glossy_samples": 1, "glossy_candidates": 1},
     "resample M=4": {"glossy_candidates": 4},

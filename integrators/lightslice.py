@@ -31,7 +31,7 @@ from lightslice_mi.lightslice.planning import (
     keeps_prepass,
 )
 from lightslice_mi.lightslice.refinement import PerSliceClusters
-from lightslice_mi.lightslice.resampling import COMPACT
+from lightslice_mi.lightslice.resampling import COMPACT, DEFENSIVE
 from lightslice_mi.lightslice.slicing import Slices
 
 
@@ -70,6 +70,10 @@ class LightSliceIntegrator(ManyLightsIntegrator):
              "representative) in clusters whose angular radius, seen from it, is below this fraction of\n"
              "the angle over which its BSDF varies there (see above); 0 = every cluster takes\n"
              "``glossy_candidates``.", 0.0, 1.0),
+        Prop("glossy_defensive", float, DEFENSIVE, "Share of a glossy candidate's draw probability that\n"
+             "follows the VPLs' power within the cluster instead of the representatives' distribution, so\n"
+             "that no candidate in the gather point's lobe has a vanishing probability (see above); 0 =\n"
+             "the candidates are the shared representatives.", 0.0, 1.0, high_open=True),
     )
     __doc__ = r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
 
@@ -115,7 +119,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     the cone's inner half-angle (the lobe's peak) and a coin per VPL outside it, weighted by its
     inverse. Glossy gather points whose lobe is too wide for a cone choose, ``glossy_samples`` times
     per cluster, one VPL among ``glossy_candidates`` drawn from the cluster, by their own unshadowed
-    contribution (resampling);
+    contribution (resampling); the candidates are drawn apart from the shared representatives, a
+    share ``glossy_defensive`` of their probability following the VPLs' power (a defensive mixture);
     where a cluster is small, seen from the gather point, against the angle over which its BSDF
     varies there, the gather point takes one candidate, its own representative, instead.
     Lambertian scenes have none of these and render as without. The measurements behind each default
@@ -168,7 +173,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
                         self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
                         self.lobe_candidates, self.lobe_ring, self.glossy_compact, self.lobe_samples,
-                        self.vpl_lobe_samples)
+                        self.vpl_lobe_samples, self.glossy_defensive)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

@@ -293,28 +293,47 @@ def test_local_share_weights_are_inverse_mixture_probabilities(scene):
     assert differs > 0
 
 
-@pytest.mark.parametrize("local_share", [0.0, 0.5])
-def test_representative_draw_frequencies(local_share):
-    # the default (luminance) refinement: within every cluster, 4000 draws hit each column with
-    # frequency q_j / sum_C q (q = global norm, mixed with the local norm when local_share > 0)
+def _norm_mixture(sc, i: int, a: float) -> np.ndarray:
+    """The representatives' draw weights in slice i: (1 - a) ||R_j|| / sum ||R|| + a ||L_j^i|| / sum
+    ||L^i||, the local norms from the (default) luminance clustering."""
+    lum = sc.local(i).reshape(sc.n, -1, 3) @ REFINEMENT_WEIGHTS
+    lnorm = np.sqrt((lum**2).sum(1))
+    return (1 - a) * sc.gnorm / sc.gnorm.sum() + a * lnorm / lnorm.sum()
+
+
+@pytest.mark.parametrize("local_share,defensive", [(0.0, 0.0), (0.5, 0.0), (0.5, 0.5)])
+def test_representative_draw_frequencies(local_share, defensive):
+    # the default (luminance) refinement: within every cluster, the draws hit each column with
+    # frequency p_j = q_j / sum_C q (q = global norm, mixed with the local norm when local_share > 0)
+    # and weigh 1 / p_j; with a defensive share b, slots lo.. follow p' = (1 - b) p + b I / sum_C I
+    # (the power I), and the first lo slots stay the draws without it
     sc = Scene(m=600, n=500, seed=3, max_slice=40, rooms=3, cross=0.02)
     assign, _ = CL.initial_clusters(sc.R, 12, seed=1)
-    S = 4000
+    S, lo = 4000, 1000
+    power = np.random.default_rng(5).random(sc.n) ** 4  # a spread of powers, none zero
+    d = RF.DefensiveDraws(mi.Float(power.astype(np.float32)), defensive, lo, S) if defensive else None
     res = RF.refine_clusters(sc.R, sc.nb, assign, 40, seed=100, num_reps=S, return_assignment=True,
-                             local_share=local_share)
+                             local_share=local_share, defensive=d)
     col = res.rep_col.numpy().reshape(-1, res.c_max, S)
+    w = res.rep_weight.numpy().reshape(-1, res.c_max, S)
+    drawn = slice(lo, S) if d else slice(0, S)
+    if d:
+        plain = RF.refine_clusters(sc.R, sc.nb, assign, 40, seed=100, num_reps=S, local_share=local_share)
+        np.testing.assert_array_equal(col[..., :lo], plain.rep_col.numpy().reshape(col.shape)[..., :lo])
+        np.testing.assert_array_equal(w[..., :lo], plain.rep_weight.numpy().reshape(w.shape)[..., :lo])
     devs = []
     for i in range(sc.r):
-        lum = sc.local(i).reshape(sc.n, -1, 3) @ REFINEMENT_WEIGHTS
-        lnorm = np.sqrt((lum**2).sum(1))
-        q = (1 - local_share) * sc.gnorm / sc.gnorm.sum() + local_share * lnorm / lnorm.sum()
+        q = _norm_mixture(sc, i, local_share)
         lab = res.assignment[i]
         for k in range(res.num_clusters[i]):
             mem = np.nonzero(lab == lab[col[i, k, 0]])[0]
-            p = q[mem] / q[mem].sum()
-            f = np.bincount(np.searchsorted(mem, col[i, k]), minlength=len(mem)) / S
-            assert np.isin(col[i, k], mem).all()
-            devs.append(np.abs(f - p) / np.sqrt(p * (1 - p) / S + 1e-9))
+            p = (1 - defensive) * q[mem] / q[mem].sum() + defensive * power[mem] / power[mem].sum()
+            j = col[i, k, drawn]
+            assert np.isin(j, mem).all()
+            at = np.searchsorted(mem, j)
+            np.testing.assert_allclose(w[i, k, drawn] * p[at], 1.0, rtol=1e-4)
+            f = np.bincount(at, minlength=len(mem)) / len(j)
+            devs.append(np.abs(f - p) / np.sqrt(p * (1 - p) / len(j) + 1e-9))
     devs = np.concatenate(devs)
     assert len(devs) > 1000 and devs.max() < 6.5 and devs.mean() < 1.0
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+import pytest
 from conftest import load, render
 
 from lightslice_mi.core.kernel import Row, ShadowRay, TransportMatrix
@@ -19,11 +20,13 @@ from lightslice_mi.lightslice.pipeline import (
 )
 from lightslice_mi.lightslice.resampling import (
     COMPACT,
+    DEFENSIVE,
     ClusterSpread,
     Resampling,
     candidates_for,
     lobe_widths,
     resample_eval,
+    vpl_power,
 )
 from lightslice_mi.lightslice.slicing import INVALID_SLICE
 
@@ -115,7 +118,8 @@ def _solve(A: TransportMatrix, seed: int, res: Resampling, columns: int = 40):
     reduced = sample_slices(A, slices, 0, 8)
     initial = cluster_columns(reduced.R, columns // 3, seed)
     glossy = glossy_without_cone(A.gp, None)
-    clusters, _ = refine_slices(reduced.R, slices, initial, columns, 8, seed, res.slots(A.gp.spp), 0.8)
+    clusters, _ = refine_slices(reduced.R, slices, initial, columns, 8, seed, res.slots(A.gp.spp), 0.8,
+                                res.defensive_draws(A.gp.spp, vpl_power(A)))
     estimate, _ = reconstruct(A, slices, clusters, glossy, res, None, seed, {})
     return np.asarray(estimate, np.float64).T, glossy, reduced
 
@@ -127,18 +131,22 @@ def _glossy_matrix(w: int = 64, h: int = 36):
     return TransportMatrix(scene, integ.last_gather, integ.last_vpls, integ.clamp, integ.max_depth)
 
 
-def test_resampled_estimate_is_unbiased_on_staircase2():
+@pytest.mark.parametrize("defensive", [0.0, DEFENSIVE])
+def test_resampled_estimate_is_unbiased_on_staircase2(defensive):
     # Same gather points, VPLs and R; the clusters, candidates and choices vary with the seed. Every
-    # column with ||R_j|| > 0 is drawable, so the mean is sum_{j: ||R_j|| > 0} A(i, j).
+    # column with ||R_j|| > 0 is drawable, so the mean is sum_{j: ||R_j|| > 0} A(i, j); with the
+    # defensive candidates also every other column of a cluster that has one.
     A = _glossy_matrix()
     runs = []
     for seed in range(1, 41):
         # with the scouts: the compact clusters take one candidate, the others eight
-        est, glossy, reduced = _solve(A, seed, Resampling(1, 8, COMPACT), columns=300)
+        est, glossy, reduced = _solve(A, seed, Resampling(1, 8, COMPACT, defensive), columns=300)
         runs.append(est[glossy].sum(0))
     assert len(glossy) > 0.1 * A.m
     norms = np.asarray(reduced.R).reshape(reduced.R.shape[0], A.n, -1)
     drawable = mi.Bool(np.abs(norms).sum((0, 2)) > 0)
+    if defensive:
+        drawable = mi.Bool(True) | drawable
     n = A.n
 
     def pairs(i, k):
@@ -151,13 +159,14 @@ def test_resampled_estimate_is_unbiased_on_staircase2():
     assert np.all(se < 0.1 * target)  # the bound is not vacuous
 
 
-def test_lambertian_rows_keep_the_shared_representatives_exactly():
+@pytest.mark.parametrize("defensive", [0.0, DEFENSIVE])
+def test_lambertian_rows_keep_the_shared_representatives_exactly(defensive):
     # The diffuse gather points' estimates do not change when the glossy ones resample: the same
     # representatives (slot t of each cluster) and the same kernel (to float rounding: without the
     # glossy rows the tiles of the sum cut a row's slots elsewhere).
     A = _glossy_matrix(48, 27)
     shared, glossy, _ = _solve(A, 3, Resampling(1, 1))
-    resampled, _, _ = _solve(A, 3, Resampling(1, 8))
+    resampled, _, _ = _solve(A, 3, Resampling(1, 8, 0.0, defensive))
     diffuse = np.setdiff1d(np.arange(A.m), glossy)
     np.testing.assert_allclose(resampled[diffuse], shared[diffuse], rtol=1e-6, atol=1e-9)
     assert not np.array_equal(resampled[glossy], shared[glossy])

@@ -43,7 +43,8 @@ from lightslice_mi.lightslice.lobes import (
 )
 from lightslice_mi.lightslice.planning import use_luminance
 from lightslice_mi.lightslice.refinement import PerSliceClusters, SliceSubset, refine_clusters, refine_subset
-from lightslice_mi.lightslice.resampling import COMPACT, Resampling, resample
+from lightslice_mi.lightslice.representatives import DefensiveDraws
+from lightslice_mi.lightslice.resampling import COMPACT, DEFENSIVE, Resampling, resample, vpl_power
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
     Slices,
@@ -219,12 +220,14 @@ def slice_neighbors(slices: Slices, num_neighbors: int) -> np.ndarray:
 
 
 def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, columns: int, num_neighbors: int,
-                  seed: int, num_reps: int, local_share: float) -> tuple[PerSliceClusters, int]:
+                  seed: int, num_reps: int, local_share: float,
+                  defensive: DefensiveDraws | None = None) -> tuple[PerSliceClusters, int]:
     """Step 4: per slice, split C_k^R on L_i (its rows and its neighbours') up to ``columns`` clusters,
-    with ``num_reps`` representatives each; returns the clusters and the neighbour count used."""
+    with ``num_reps`` representatives each (``defensive``: the glossy candidates' slots); returns the
+    clusters and the neighbour count used."""
     nb = slice_neighbors(slices, num_neighbors)
     return refine_clusters(R, nb, initial.assign, columns, seed, num_reps=num_reps,
-                           local_share=local_share), nb.shape[1]
+                           local_share=local_share, defensive=defensive), nb.shape[1]
 
 
 def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
@@ -326,11 +329,12 @@ class Settings:
     glossy_compact: float = COMPACT
     lobe_samples: int = LOBE_SAMPLES
     vpl_lobe_samples: int = VPL_LOBE_SAMPLES
+    glossy_defensive: float = DEFENSIVE
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
-        return (Resampling(self.glossy_samples, self.glossy_candidates, self.glossy_compact) if len(glossy)
-                else Resampling())
+        return (Resampling(self.glossy_samples, self.glossy_candidates, self.glossy_compact,
+                           self.glossy_defensive) if len(glossy) else Resampling())
 
 
 @dataclass
@@ -393,7 +397,8 @@ def slice_stages(A: TransportMatrix, g: GlobalStages, settings: Settings, seed: 
     release_memory()  # the refinement's batches and the reconstruction reuse nothing of stages 1-3
     with timed(times, "refinement", A.progress):
         clusters, k = refine_slices(g.reduced.R, g.slices, g.initial, settings.columns, settings.neighbors,
-                                    seed, g.res.slots(A.gp.spp), settings.local_share)
+                                    seed, g.res.slots(A.gp.spp), settings.local_share,
+                                    g.res.defensive_draws(A.gp.spp, vpl_power(A)))
     release_memory()
     estimate, lobe_pairs = reconstruct(A, g.slices, clusters, g.glossy, g.res, g.lobes, seed, times)
     return SliceEstimate(estimate, clusters.num_clusters, k, lobe_pairs, clusters.stats, clusters)
@@ -465,7 +470,8 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     glossy = glossy[local[glossy] != INVALID_SLICE]
     with timed(times, "refinement"):
         clusters = refine_subset(mi.TensorXf(task.rows), task.local_rows, task.subset, mi.UInt32(task.assign),
-                                 settings.columns, seed, res.slots(gp.spp), settings.local_share)
+                                 settings.columns, seed, res.slots(gp.spp), settings.local_share,
+                                 res.defensive_draws(gp.spp, vpl_power(A)))
     release_memory()
     estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times)
     values = np.asarray(dr.gather(type(estimate), estimate, mi.UInt32(task.gather_points)))

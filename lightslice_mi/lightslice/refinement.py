@@ -42,7 +42,7 @@ from lightslice_mi.lightslice.planning import (
     splittable,
     use_luminance,
 )
-from lightslice_mi.lightslice.representatives import draw_representatives, shrink_slots
+from lightslice_mi.lightslice.representatives import DefensiveDraws, draw_representatives, shrink_slots
 from lightslice_mi.lightslice.slicing import segment_ids
 from lightslice_mi.lightslice.split_kernels import (
     DEFAULT_BINS,
@@ -525,10 +525,10 @@ def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: 
                 num_reps: int, batch_slices: int | None, nbins: int = DEFAULT_BINS, want_assign: bool = False,
                 min_share: float = 0.0, sample: int = 0, local_share: float = 0.0,
                 luminance: bool = False, subset: SliceSubset | None = None,
-                stratified: bool = False) -> PerSliceClusters:
+                stratified: bool = False, defensive: DefensiveDraws | None = None) -> PerSliceClusters:
     """Refine every slice (rows[i]: the rows of R forming L_i) from the clusters ``assign`` to
     ``budget`` clusters, in batches of slices (planned from the memory budget when ``batch_slices`` is
-    None), and draw ``num_reps`` representatives per cluster (``stratified``: see
+    None), and draw ``num_reps`` representatives per cluster (``stratified``, ``defensive``: see
     :func:`~lightslice_mi.lightslice.representatives.draw_representatives`); the driver behind
     :func:`refine_clusters` and MRCS's global split and representatives. With ``subset``, R holds
     only some rows of the whole reduced matrix and ``rows`` only some of its slices
@@ -540,6 +540,11 @@ def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: 
     rows = np.searchsorted(used, rows)
     gl = prepare_global(R, assign, luminance, used, None if subset is None else subset.column_norms)
     stats["t_prepare"] = time.perf_counter() - t0
+    if defensive is not None and not (0 <= defensive.lo <= defensive.hi <= num_reps
+                                      and 0.0 <= defensive.share < 1.0):
+        raise LightsliceError(f"refine_clusters: defensive slots {defensive.lo}..{defensive.hi} of "
+                              f"{num_reps} with share {defensive.share!r} (must lie in [0, 1))")
+    power_q = defensive.quantized(gl.order) if defensive is not None else None
     nsl = rows.shape[0]
     c_alloc = max(1, min(max(int(budget), gl.rep_init), gl.n_pos))
     out_col = dr.zeros(mi.UInt32, nsl * c_alloc * num_reps)
@@ -567,7 +572,8 @@ def run_batches(R: mi.TensorXf, rows: np.ndarray, assign: mi.UInt32, *, budget: 
         batch.refine()
         if want_assign:
             assignment[a:b] = batch.assignment()
-        num_cl[a:b] = draw_representatives(batch, num_reps, c_alloc, out_col, out_w, stratified)
+        num_cl[a:b] = draw_representatives(batch, num_reps, c_alloc, out_col, out_w, stratified, defensive,
+                                           power_q)
         del batch
         stats["batches"] += 1
     c_max = max(1, int(num_cl.max()))
@@ -582,7 +588,8 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
                     seed: int, batch_slices: int | None = None, num_reps: int = 1, nbins: int = DEFAULT_BINS,
                     min_local_share: float = DEFAULT_MIN_LOCAL_SHARE, cut_sample: int = DEFAULT_CUT_SAMPLE,
                     return_assignment: bool = False, local_share: float = 0.0,
-                    luminance: bool | None = None) -> PerSliceClusters:
+                    luminance: bool | None = None,
+                    defensive: DefensiveDraws | None = None) -> PerSliceClusters:
     """Per-Slice Cluster Refinement + Per-Slice Reconstruction representatives, all slices in lock step.
 
     Every slice i starts from the global clusters ``assign`` (C_k^{L_i} = C_k^R) and repeatedly splits
@@ -625,6 +632,8 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
             ||L_j^i|| instead of the global ||R_j|| (0: the paper's global norm).
         luminance: cluster the luminance of L_i's columns (k+1 coordinates) rather than RGB (3(k+1));
             None: ``DEFAULT_LUMINANCE`` when L_i has >= ``LUMINANCE_MIN_ROWS`` rows.
+        defensive: slots of every cluster drawn from a defensive mixture with the VPLs' power
+            (:class:`~lightslice_mi.lightslice.representatives.DefensiveDraws`; None: none).
     """
     r, n = check_reduced(R)
     num_reps = check_num_reps(num_reps, seed)
@@ -646,12 +655,13 @@ def refine_clusters(R: mi.TensorXf, neighbors: np.ndarray, assign: mi.UInt32, nu
     return run_batches(R, rows, assign, budget=int(num_clusters_per_slice), seed=seed, num_reps=num_reps,
                        batch_slices=batch_slices, nbins=int(nbins), want_assign=return_assignment,
                        min_share=float(min_local_share), sample=int(cut_sample),
-                       local_share=float(local_share), luminance=use_luminance(luminance, rows.shape[1]))
+                       local_share=float(local_share), luminance=use_luminance(luminance, rows.shape[1]),
+                       defensive=defensive)
 
 
 def refine_subset(R_rows: mi.TensorXf, local_rows: np.ndarray, subset: SliceSubset, assign: mi.UInt32,
                   num_clusters_per_slice: int, seed: int, num_reps: int = 1,
-                  local_share: float = 0.0) -> PerSliceClusters:
+                  local_share: float = 0.0, defensive: DefensiveDraws | None = None) -> PerSliceClusters:
     """:func:`refine_clusters` for the slices ``subset.slice_ids`` only, from the rows of R their local
     matrices use: ``local_rows[b]`` lists slice b's rows L_i (its own first, then its neighbours') as
     indices into ``R_rows``. Slice b's clusters and representatives are those the whole render gives
@@ -668,4 +678,4 @@ def refine_subset(R_rows: mi.TensorXf, local_rows: np.ndarray, subset: SliceSubs
                        num_reps=check_num_reps(num_reps, seed), batch_slices=None,
                        min_share=DEFAULT_MIN_LOCAL_SHARE, sample=DEFAULT_CUT_SAMPLE,
                        local_share=float(local_share), luminance=use_luminance(None, rows.shape[1]),
-                       subset=subset)
+                       subset=subset, defensive=defensive)

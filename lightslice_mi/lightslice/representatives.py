@@ -13,6 +13,8 @@ unbiased for any partition. Random numbers are keyed by (seed, slice, cluster, s
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
@@ -22,8 +24,129 @@ from lightslice_mi.errors import LightsliceError
 from lightslice_mi.lightslice.arrays import to_np, u32, uniform64
 
 
+@dataclass(frozen=True)
+class DefensiveDraws:
+    """Slots ``lo`` .. ``hi`` - 1 of every cluster drawn from the defensive mixture
+
+        p'(j | C_k) = (1 - b) p(j | C_k) + b I_j / sum_{p in C_k} I_p,   b = ``share``,
+
+    of the representatives' distribution p and the VPLs' power I_j (``power``, column order: the
+    luminance of their intensity), with weight 1 / p'. These are the resampling's candidates
+    (:mod:`~lightslice_mi.lightslice.resampling`): a candidate's weight Â / p' is at most
+    Â sum_C I / (b I_j), what the cluster's whole power would give from where j is, however small
+    p(j | C_k) is."""
+
+    power: mi.Float
+    share: float
+    lo: int
+    hi: int
+
+    def quantized(self, order: mi.UInt32) -> mi.UInt64:
+        """pi_q = ceil(I 2^61 / sum_p I_p) in the refinement's q order ``order`` (position -> column):
+        integers whose prefix sums are exact, as the norms' are."""
+        total = float(dr.sum(mi.Float64(self.power))[0])
+        scale = 2.0**61 / total if total > 0 else 0.0
+        pq = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, self.power, order)) * scale))
+        dr.eval(pq)
+        return pq
+
+
+class _Clusters(NamedTuple):
+    """The (slice, cluster) pairs of a batch that get representatives: batch slice, cluster, first
+    position of its range, its length, its output slot."""
+
+    bi: np.ndarray
+    ki: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    slot: np.ndarray
+
+
+def _cluster_totals(Pin: mi.UInt64, B: int, ncl_max: int, exists: np.ndarray, st: np.ndarray,
+                    ln: np.ndarray, base_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(prefix before, sum over the range) of every (slice, cluster) of the inclusive prefix sums
+    ``Pin``."""
+    end_pos = base_pos + np.maximum(ln, 1) - 1
+    P_end = to_np(dr.gather(mi.UInt64, Pin, u32(end_pos.reshape(-1)))).astype(np.uint64)
+    P_end = P_end.reshape(B, ncl_max)
+    P_beg = to_np(dr.gather(mi.UInt64, Pin, u32(np.maximum(base_pos - 1, 0).reshape(-1))))
+    P_beg = P_beg.astype(np.uint64)
+    P_beg = np.where(st > 0, P_beg.reshape(B, ncl_max), np.uint64(0))
+    Wc = np.where(exists & (ln > 0), P_end - P_beg, np.uint64(0)).astype(np.uint64)
+    return P_beg, Wc
+
+
+def _draw(batch, Pin: mi.UInt64, beg_np: np.ndarray, wcl_np: np.ndarray, cl: _Clusters,
+          key_np: np.ndarray, out_base: np.ndarray, ts: np.ndarray, num_reps: int, stratified: bool,
+          out_col: mi.UInt32, out_w: mi.Float, mix=None) -> None:
+    """Draw slots ``ts`` of the clusters ``cl`` by inverting the integer cdf ``Pin`` (or, with
+    ``mix`` = (Pin_p, beg_p, wcl_p, b), the mixture of :class:`DefensiveDraws`: the power cdf with
+    probability b) and write column and inverse probability to ``out_col`` / ``out_w``."""
+    gl, n = batch.gl, batch.n
+    T = len(ts)
+    L = len(cl.bi) * T
+    if L == 0:
+        return
+    lane = dr.arange(mi.UInt32, L)
+    cidx = lane // T
+    t = dr.gather(mi.UInt32, u32(ts), lane - cidx * T)
+    key = dr.gather(mi.UInt64, mi.UInt64(key_np), cidx)
+    if stratified:
+        uu = uniform64(key, batch.seed) + mi.Float64(t) * dr.opaque(mi.Float64, 1.0 / num_reps)
+        uu = dr.select(uu >= 1.0, uu - 1.0, uu)
+    else:
+        uu = uniform64(key | mi.UInt64(t), batch.seed)
+    beg = dr.gather(mi.UInt64, mi.UInt64(beg_np), cidx)
+    wcl = dr.gather(mi.UInt64, mi.UInt64(wcl_np), cidx)
+    start_l = dr.gather(mi.UInt32, u32(cl.start), cidx)
+    len_l = dr.gather(mi.UInt32, u32(cl.length), cidx)
+    if mix is None:
+        use_p = dr.zeros(mi.Bool, L)
+        c_beg, c_wcl = beg, wcl
+    else:
+        Pin_p, bp_np, wp_np = mix[:3]
+        beg_p = dr.gather(mi.UInt64, mi.UInt64(bp_np), cidx)
+        wcl_p = dr.gather(mi.UInt64, mi.UInt64(wp_np), cidx)
+        # a cluster without power keeps p: its b is 0
+        b = dr.select(wcl_p > 0, dr.opaque(mi.Float64, mix[3]), 0.0)
+        use_p = uu < b
+        uu = dr.select(use_p, uu / b, (uu - b) / (1.0 - b))
+        c_beg, c_wcl = dr.select(use_p, beg_p, beg), dr.select(use_p, wcl_p, wcl)
+    off = dr.minimum(mi.UInt64(dr.floor(uu * mi.Float64(c_wcl))), c_wcl - 1)
+    target = c_beg + off
+
+    def cdf(k):
+        ok = k < len_l
+        if mix is None:
+            return dr.gather(mi.UInt64, Pin, start_l + k, ok)
+        return dr.select(use_p, dr.gather(mi.UInt64, Pin_p, start_l + k, ok & use_p),
+                         dr.gather(mi.UInt64, Pin, start_l + k, ok & ~use_p))
+
+    kf = dr.binary_search(0, n, lambda k: (k < len_l) & (cdf(k) <= target))
+    kf = dr.minimum(kf, len_l - 1)
+    j = start_l + kf
+    prev = dr.select(kf > 0, dr.gather(mi.UInt64, Pin, j - 1, kf > 0), beg)
+    width = dr.gather(mi.UInt64, Pin, j) - prev
+    # weight = sum_C q / q_j: exactly the inverse of the probability with which j was drawn,
+    # so the estimator is unbiased (q_j ~ ||R_j||, sum_C q ~ sum_{p in C} ||R_p||)
+    if mix is None:
+        wgt = dr.select(width > 0, mi.Float64(wcl) / mi.Float64(width), 0.0)
+    else:
+        prev_p = dr.select(kf > 0, dr.gather(mi.UInt64, Pin_p, j - 1, kf > 0), beg_p)
+        width_p = dr.gather(mi.UInt64, Pin_p, j) - prev_p
+        pj = ((1.0 - b) * mi.Float64(width) / mi.Float64(wcl)
+              + b * mi.Float64(width_p) / dr.maximum(mi.Float64(wcl_p), 1.0))
+        wgt = dr.select(pj > 0, dr.rcp(pj), 0.0)
+    col = dr.gather(mi.UInt32, gl.order, dr.gather(mi.UInt32, batch.state_q, j))
+    out_slot = dr.gather(mi.UInt32, u32(out_base), cidx) + t
+    dr.scatter(out_col, col, out_slot)
+    dr.scatter(out_w, mi.Float(wgt), out_slot)
+    dr.eval(out_col, out_w)
+
+
 def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, out_w: mi.Float,
-                         stratified: bool = False) -> np.ndarray:
+                         stratified: bool = False, defensive: DefensiveDraws | None = None,
+                         power_q: mi.UInt64 | None = None) -> np.ndarray:
     """Draw ``num_reps`` representatives per cluster over all its members, with probability
     proportional to the global norm ||R_j|| (the paper), or, with ``local_share`` = a > 0, to the
     mixture (1 - a) ||R_j|| / sum_p ||R_p|| + a ||L_j^i|| / sum_p ||L_p^i|| of the global and the
@@ -35,6 +158,9 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
     gather point's estimate stays unbiased, and the s draws that a pixel's s samples average cover the
     cluster's distribution evenly (a column holding a share p of it is drawn floor(s p) or
     ceil(s p) times instead of Binomial(s, p)).
+
+    With ``defensive``, its slots are drawn from the defensive mixture instead (:class:`DefensiveDraws`;
+    ``power_q``: :meth:`DefensiveDraws.quantized`).
 
     Writes slot (slice*c_max + k)*s + t of ``out_col``/``out_w``; returns the clusters with a
     representative per slice.
@@ -67,14 +193,7 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
     st = np.where(exists, batch.fstart[:, :ncl_max], 0)
     ln = np.where(exists, batch.len[:, :ncl_max], 0)
     base_pos = np.arange(B)[:, None] * n + st
-    end_pos = base_pos + np.maximum(ln, 1) - 1
-    P_end = to_np(dr.gather(mi.UInt64, Pin, u32(end_pos.reshape(-1)))).astype(np.uint64)
-    P_end = P_end.reshape(B, ncl_max)
-    P_beg = to_np(dr.gather(mi.UInt64, Pin, u32(np.maximum(base_pos - 1, 0).reshape(-1))))
-    P_beg = P_beg.astype(np.uint64)
-    P_beg = np.where(st > 0, P_beg.reshape(B, ncl_max), np.uint64(0))
-    # sum_{p in C} q_p
-    Wc = np.where(exists & (ln > 0), P_end - P_beg, np.uint64(0)).astype(np.uint64)
+    P_beg, Wc = _cluster_totals(Pin, B, ncl_max, exists, st, ln, base_pos)
     has_rep = Wc > 0
     num_cl = has_rep.sum(1)
     if (num_cl > c_max).any():
@@ -82,40 +201,23 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
             f"refine_clusters: internal error, {num_cl.max()} clusters > c_max = {c_max}")
     slot_of = np.cumsum(has_rep, axis=1) - 1
     bi, ki = np.nonzero(has_rep)
-    L = len(bi) * num_reps
-    if L > 0:
-        lane = dr.arange(mi.UInt32, L)
-        cidx = lane // num_reps
-        t = lane - cidx * num_reps
-        gslice = batch.slices_b[bi]
-        key_np = ((batch.ids_b[bi].astype(np.uint64) << np.uint64(40))
-                  | (ki.astype(np.uint64) << np.uint64(16)))
-        key = dr.gather(mi.UInt64, mi.UInt64(key_np), cidx)
-        if stratified:
-            uu = uniform64(key, batch.seed) + mi.Float64(t) * dr.opaque(mi.Float64, 1.0 / num_reps)
-            uu = dr.select(uu >= 1.0, uu - 1.0, uu)
-        else:
-            uu = uniform64(key | mi.UInt64(t), batch.seed)
-        beg = dr.gather(mi.UInt64, mi.UInt64(P_beg[bi, ki]), cidx)
-        wcl = dr.gather(mi.UInt64, mi.UInt64(Wc[bi, ki]), cidx)
-        start_l = dr.gather(mi.UInt32, u32(base_pos[bi, ki]), cidx)
-        len_l = dr.gather(mi.UInt32, u32(ln[bi, ki]), cidx)
-        off = dr.minimum(mi.UInt64(dr.floor(uu * mi.Float64(wcl))), wcl - 1)
-        target = beg + off
-        kf = dr.binary_search(
-            0, n, lambda k: (k < len_l) & (dr.gather(mi.UInt64, Pin, start_l + k, k < len_l) <= target))
-        kf = dr.minimum(kf, len_l - 1)
-        j = start_l + kf
-        prev = dr.select(kf > 0, dr.gather(mi.UInt64, Pin, j - 1, kf > 0), beg)
-        width = dr.gather(mi.UInt64, Pin, j) - prev
-        # weight = sum_C q / q_j: exactly the inverse of the probability with which j was drawn,
-        # so the estimator is unbiased (q_j ~ ||R_j||, sum_C q ~ sum_{p in C} ||R_p||)
-        wgt = dr.select(width > 0, mi.Float64(wcl) / mi.Float64(width), 0.0)
-        col = dr.gather(mi.UInt32, gl.order, dr.gather(mi.UInt32, batch.state_q, j))
-        out_slot = (dr.gather(mi.UInt32, u32(gslice * c_max + slot_of[bi, ki]), cidx) * num_reps + t)
-        dr.scatter(out_col, col, out_slot)
-        dr.scatter(out_w, mi.Float(wgt), out_slot)
-        dr.eval(out_col, out_w)
+    if len(bi) == 0:
+        batch.stats["t_reps"] += time.perf_counter() - t2
+        return num_cl
+    cl = _Clusters(bi, ki, base_pos[bi, ki], ln[bi, ki], slot_of[bi, ki])
+    key_np = ((batch.ids_b[bi].astype(np.uint64) << np.uint64(40)) | (ki.astype(np.uint64) << np.uint64(16)))
+    out_base = (batch.slices_b[bi] * c_max + cl.slot) * num_reps
+    lo, hi = (defensive.lo, defensive.hi) if defensive is not None else (num_reps, num_reps)
+    plain = np.r_[0:lo, hi:num_reps]
+    _draw(batch, Pin, P_beg[bi, ki], Wc[bi, ki], cl, key_np, out_base, plain, num_reps, stratified,
+          out_col, out_w)
+    if hi > lo:
+        pq = dr.gather(mi.UInt64, power_q, batch.state_q)
+        Pin_p = dr.block_prefix_sum(pq, n, exclusive=False)
+        dr.eval(Pin_p)
+        Pb_p, Wc_p = _cluster_totals(Pin_p, B, ncl_max, exists, st, ln, base_pos)
+        _draw(batch, Pin, P_beg[bi, ki], Wc[bi, ki], cl, key_np, out_base, np.arange(lo, hi), num_reps,
+              stratified, out_col, out_w, (Pin_p, Pb_p[bi, ki], Wc_p[bi, ki], defensive.share))
     batch.stats["t_reps"] += time.perf_counter() - t2
     return num_cl
 

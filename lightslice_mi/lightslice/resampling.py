@@ -5,8 +5,8 @@ gather points of a slice: the estimate of the cluster's part of row x is A(x, j)
 x's BSDF is glossy, A(x, :) inside C_k is dominated by the few VPLs in x's own lobe, which another
 gather point's representative rarely hits (paper, section 5). A glossy gather point instead resamples
 (resampled importance sampling: Talbot et al. 2005; the selection step of ReSTIR, Bitterli et al.
-2020): for each cluster C_k it takes M candidates j_1..j_M ~ p(j | C_k) (the slice's own
-representatives, drawn by stage 5 for this purpose), weighs each by its unshadowed contribution
+2020): for each cluster C_k it takes M candidates j_1..j_M ~ p(j | C_k) (drawn per slice by stage 5
+for this purpose), weighs each by its unshadowed contribution
 
     w_c = Â(x, j_c) / p(j_c | C_k),    Â(x, j) = luminance(A(x, j) without V(x, j)),
 
@@ -18,6 +18,18 @@ The estimate is unbiased wherever p > 0 (Â > 0 wherever A > 0, since A = Â-col
 element evaluations without a ray and one ray, and with M = 1 it is exactly the shared estimator
 A(x, j_1) / p(j_1 | C_k). K independent selections (disjoint candidates) are averaged: K rays per
 cluster, the variance of the shared one divided by about K (``glossy_samples``).
+
+**Defensive candidates.** The candidates share a slice: a candidate j with a small p(j | C_k)
+(its column is faint in the slice's rows of R) but inside the sharp lobes of many of the slice's
+glossy gather points gets a weight w = Â / p far above the others in all of them, a patch of the
+image that one draw makes too bright (and, where it is not drawn, too dark). With
+``Resampling.defensive`` = b > 0 the candidates are drawn apart from the shared representatives,
+from the mixture p'(j | C_k) = (1 - b) p(j | C_k) + b I_j / sum_{p in C_k} I_p with the VPLs' power
+I (:class:`~lightslice_mi.lightslice.representatives.DefensiveDraws`; defensive importance
+sampling, Hesterberg 1995): a weight is then at most Â(x, j) sum_C I / (b I_j), what the cluster's
+whole power would give x from where j is. The estimate stays unbiased (each candidate's weight is
+the inverse of its own probability), and a column that no row of the slice sees can still be drawn.
+A compact cluster's one candidate (below) stays the shared representative.
 
 The selection is streamed (a reservoir of one): candidate c replaces the kept one with probability
 w_c / (w_1 + ... + w_c), with a uniform keyed by (seed, gather point, cluster, selection, candidate)
@@ -52,6 +64,7 @@ from lightslice_mi.core.rng import Stream
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
 from lightslice_mi.lightslice.lobes import mirror, probe_lobe
+from lightslice_mi.lightslice.representatives import DefensiveDraws
 
 #: Scouts per cluster and slice whose spread decides where a glossy gather point resamples.
 SCOUTS = 16
@@ -59,6 +72,9 @@ SCOUTS = 16
 #: fraction of the scale on which x's BSDF varies there (module docstring). A lobe that falls as
 #: theta^-4 (a GGX tail) then changes by at most ~2x across the cluster.
 COMPACT = 0.1
+#: Default of ``glossy_defensive``: the share b of every candidate's draw probability that follows
+#: the VPLs' power instead of the representatives' distribution (module docstring).
+DEFENSIVE = 0.5
 #: Ring angles (radians from the mirror direction) at which :func:`lobe_widths` probes a lobe.
 WIDTH_ANGLES = (0.03, 0.06, 0.1, 0.15, 0.22, 0.33, 0.5, 0.75)
 #: Width of a lobe that never falls to half its peak within ``WIDTH_ANGLES``, or that has no peak
@@ -71,14 +87,16 @@ class Resampling:
     """How glossy gather points use their clusters: ``K`` selections of ``M`` candidates each.
 
     K = M = 1 is the paper's shared representative; M = 1, K > 1 averages K shared representatives;
-    M > 1 resamples. Stage 5 draws ``spp * K * M`` representatives per cluster (:attr:`draws`), and
-    :attr:`scouts` more where clusters more compact than ``compact`` take one candidate (0: every
-    cluster takes M).
+    M > 1 resamples. Stage 5 draws ``spp * K * M`` candidates per cluster (:attr:`draws`), from the
+    defensive mixture with share ``defensive`` after the ``spp`` shared representatives (0: the
+    first candidates are the shared representatives), and :attr:`scouts` more where clusters more
+    compact than ``compact`` take one candidate (0: every cluster takes M).
     """
 
     K: int = 1
     M: int = 1
     compact: float = 0.0
+    defensive: float = 0.0
 
     @property
     def draws(self) -> int:
@@ -95,9 +113,20 @@ class Resampling:
         """Scouts per cluster and slice (:func:`cluster_spread`): only where compact clusters exist."""
         return SCOUTS if self.compact > 0 and self.M > 1 else 0
 
+    def first_candidate(self, spp: int) -> int:
+        """Slot of the first candidate in a cluster's slots: after the ``spp`` shared representatives
+        where the candidates come from the defensive mixture, else the shared ones are candidates."""
+        return spp if self.defensive > 0 and self.active else 0
+
     def slots(self, spp: int) -> int:
-        """Representatives stage 5 draws per cluster and slice: the candidates, then the scouts."""
-        return spp * self.draws + self.scouts
+        """Representatives stage 5 draws per cluster and slice: the shared ones (when the candidates
+        are drawn apart), the candidates, then the scouts."""
+        return self.first_candidate(spp) + spp * self.draws + self.scouts
+
+    def defensive_draws(self, spp: int, power: mi.Float) -> DefensiveDraws | None:
+        """The candidates' slots drawn from the defensive mixture with the VPLs' ``power``, or None."""
+        lo = self.first_candidate(spp)
+        return DefensiveDraws(power, self.defensive, lo, lo + spp * self.draws) if lo else None
 
 
 @dataclass(frozen=True)
@@ -139,6 +168,13 @@ def cluster_spread(A: TransportMatrix, rep_col: mi.UInt32, rep_w: mi.Float, c_ma
     radius = np.where(mode == 2, rad_d, rad_p).astype(np.float32)
     return (mi.UInt32(mode.astype(np.uint32)), mi.Vector3f(*(center[:, c] for c in range(3))),
             mi.Float(radius))
+
+
+def vpl_power(A: TransportMatrix) -> mi.Float:
+    """I_j, the luminance of every VPL's intensity: the defensive part of the candidates' draws."""
+    power = luminance(A.vpls.intensity)
+    dr.eval(power)
+    return power
 
 
 def lobe_widths(gp: GatherPoints, gids: np.ndarray) -> mi.Float:
@@ -236,7 +272,7 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
     """The (gather point, lane) -> (estimate, mask) map of :func:`resample`: lane = k K + q for
     cluster k and selection q; the estimate includes the 1 / K of the average. With ``spread``,
     compact clusters take one candidate (:func:`candidates_for`)."""
-    K, M, S = res.K, res.M, res.slots(spp)
+    K, M, S, first = res.K, res.M, res.slots(spp), res.first_candidate(spp)
     salt = stream_key(seed, Stream.GLOSSY_RESAMPLING)
 
     def evaluate(i: mi.UInt32, lane: mi.UInt32):
@@ -253,6 +289,11 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
         if spread is not None:
             m_lane = candidates_for(row, spread, sl * dr.opaque(mi.UInt32, c_max) + kk, M, res.compact,
                                     row.active)
+        if first:
+            # a compact cluster's one candidate is the shared representative (drawn by p, which
+            # follows what the slice's rows see), the others' come from the defensive mixture
+            shared = mi.Bool(False) if m_lane is None else m_lane == 1
+            slot0 += dr.select(shared, 0, dr.opaque(mi.UInt32, first))
         y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, m_lane)
         if exclude is not None:
             # a pair summed elsewhere (a VPL's lobe cone): the estimate is of A without it, still
@@ -277,7 +318,7 @@ def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col:
     order = dr.gather(mi.UInt32, mi.UInt32(gids.astype(np.uint32)), order)
     spread = None
     if res.scouts:
-        S, first = res.slots(spp), spp * res.draws
+        S, first = res.slots(spp), res.first_candidate(spp) + spp * res.draws
         mode, center, radius = cluster_spread(A, rep_col, rep_w, c_max, S, first)
         spread = ClusterSpread(mode, center, radius, lobe_widths(A.gp, gids))
     evaluate = resample_eval(A, slice_id, rep_col, rep_w, c_max, spp, res, seed, invalid_slice, exclude,
