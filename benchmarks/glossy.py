@@ -8,6 +8,12 @@ Per scene and setting: time per stage, the glossy stages' share, shadow rays and
 gather point, the error against the exact sums on a pixel subset (all its pixels, the glossy ones and
 the diffuse ones), and on 16x16 crops of the most glossy regions the ratio of the crop's mean to a
 ``vpl`` render of the same crop at ``--crop-spp``. Results: ``benchmarks/results/glossy.md`` / ``.json``.
+
+With ``--tail N`` it measures instead, per setting, how LightSlice's estimate of single rows of A is
+spread on N random resampling (glossy) gather points: the ratio of the row estimate to the exact row
+sum sum_j A(x, j) (the same gather points and VPLs in every setting), its percentiles and the
+relative RMS error; the plot is the ratio's complementary distribution. The heavy tail of that ratio
+is what makes patches of the image too bright.
 Each (scene, setting) record is kept in ``benchmarks/results/.glossy_cache.json``, keyed by the
 package's sources, so an interrupted run resumes where it stopped and a changed one renders again.
 """
@@ -25,8 +31,17 @@ import numpy as np
 import lightslice_mi  # noqa: F401  (libLLVM and variant)
 from benchmarks.common import RESULTS, md_table, shared_scenes, write_results
 from lightslice_mi.backend.jit import release_memory
+from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import splat
-from lightslice_mi.core.reference import choose_pixels, subset_errors, subset_reference, tile_size
+from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.reference import (
+    choose_pixels,
+    gather_rows,
+    subset_errors,
+    subset_reference,
+    tile_size,
+)
+from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.distributed.spec import source_hash
 from lightslice_mi.io import crops
 from lightslice_mi.progress import set_quiet
@@ -168,6 +183,101 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
     return rows
 
 
+def run_tail(rel: str, args) -> list[dict]:
+    """Row estimates against exact row sums on ``args.tail`` random resampling gather points and as
+    many others."""
+    w, h = args.resolution
+    scene = mi.load_file(str(shared_scenes() / rel), resx=w, resy=h, spp=args.spp, max_depth=8)
+    small = mi.load_file(str(shared_scenes() / rel), resx=max(w // 8, 16), resy=max(h // 8, 9),
+                         spp=args.spp, max_depth=8)
+    rows, pick, exact, ref_glossy = [], None, None, None
+    for name in args.settings:
+        integ = mi.load_dict({"type": "lightslice", "num_vpls": args.vpls, **SETTINGS[name]})
+        integ.render(small, seed=0)  # untimed: compiles the setting's kernels
+        kept = {}
+
+        def keep(A, seed, stats, solve=integ.solve, kept=kept):
+            est = solve(A, seed, stats)
+            kept["row"] = np.asarray(luminance(est), np.float64)
+            return est
+
+        integ.solve = keep
+        t0 = time.perf_counter()
+        integ.render(scene, seed=0)
+        total = time.perf_counter() - t0
+        glossy = np.asarray(integ.last_result.glossy)
+        if pick is None:
+            # the same gather points and VPLs in every setting (same seed): one set of exact sums on
+            # N resampling gather points and N others
+            rng = numpy_rng(0, Stream.REFERENCE_PIXELS)
+            valid = np.flatnonzero(np.asarray(integ.last_gather.valid))
+            groups = {"resampled": glossy, "other": np.setdiff1d(valid, glossy)}
+            pick = {k: np.sort(rng.choice(g, min(args.tail, len(g)), replace=False))
+                    for k, g in groups.items()}
+            t1 = time.perf_counter()
+            allp = np.concatenate(list(pick.values()))
+            A = TransportMatrix(scene, gather_rows(integ.last_gather, allp), integ.last_vpls, integ.clamp,
+                                integ.max_depth)
+            sums = np.asarray(luminance(A.row_sums("tail_reference")), np.float64)
+            exact = dict(zip(pick, np.split(sums, [len(pick["resampled"])]), strict=True))
+            print(f"{rel}: exact sums on {len(allp)} gather points in {time.perf_counter() - t1:.0f} s",
+                  flush=True)
+            ref_glossy = glossy
+        elif not np.array_equal(glossy, ref_glossy):
+            raise SystemExit(f"{name}: other resampling gather points than the first setting's")
+        tm = integ.last_stats["times"]
+        for group, ids in pick.items():
+            est, ex = kept["row"][ids], exact[group]
+            ok = ex > 0
+            ratio = est[ok] / ex[ok]
+            row = {"scene": rel, "setting": name, "props": SETTINGS[name], "rows": group, "seconds": total,
+                   "glossy_resampling_seconds": tm.get("glossy_resampling", 0.0),
+                   "gather_points": int(len(ids)),
+                   "mean_ratio": float(est.mean() / ex.mean()),
+                   "rms_rel": float(np.sqrt(np.mean((est - ex) ** 2)) / ex.mean()),
+                   "mean_abs_rel": float(np.mean(np.abs(ratio - 1))),
+                   "median_abs_rel": float(np.median(np.abs(ratio - 1))),
+                   **{f"p{q}": float(np.percentile(ratio, q)) for q in (50, 90, 99, 99.9)},
+                   "max": float(ratio.max()),
+                   "ccdf": np.sort(ratio)[::-1][:: max(1, len(ratio) // 2000)].tolist()}
+            print(f"{rel} {name} {group}: {total:.0f} s, mean ratio {row['mean_ratio']:.3f}, rms "
+                  f"{row['rms_rel']:.2f}, p99.9 {row['p99.9']:.2f}, max {row['max']:.1f}", flush=True)
+            rows.append(row)
+        del integ
+        release_memory()
+    return rows
+
+
+def tail_results(args, rows: list[dict], minutes: float) -> None:
+    w, h = args.resolution
+    md = (f"{w}x{h}, {args.spp} spp, {args.vpls} VPLs, seed 0: on {args.tail} random resampling (glossy) "
+          f"gather points and {args.tail} others, the ratio of LightSlice's row estimate to the exact row "
+          f"sum sum_j A(x, j); rms = RMS error / mean exact sum. Total {minutes:.1f} min.\n\n")
+    md += md_table(rows, [("scene", "scene"), ("setting", "setting"), ("rows", "gather points"),
+                          ("seconds", "time (s)"),
+                          ("glossy_resampling_seconds", "glossy resampling (s)"),
+                          ("mean_ratio", "mean est / mean exact"), ("rms_rel", "rms"),
+                          ("mean_abs_rel", "mean abs rel"), ("median_abs_rel", "median abs rel"),
+                          ("p99", "p99"), ("p99.9", "p99.9"), ("max", "max")])
+    write_results(args.name, {"rows": rows, "args": vars(args)}, md)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for r in rows:
+        c = np.asarray(r["ccdf"])
+        ax.loglog(c, (np.arange(len(c)) + 1) / len(c), label=f"{r['scene']}: {r['setting']}, {r['rows']}",
+                  ls="-" if r["rows"] == "resampled" else "--")
+    ax.set_xlabel("row estimate / exact row sum")
+    ax.set_ylabel("share of gather points above")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(RESULTS / f"{args.name}.png", dpi=120)
+    print(md)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", nargs="+", default=["veach-ajar/scene.xml", "staircase2/scene.xml"])
@@ -179,8 +289,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--crop-spp", type=int, default=32, help="0: no crops")
     ap.add_argument("--name", default="glossy", help="result files benchmarks/results/<name>.md / .json")
     ap.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--tail", type=int, default=0,
+                    help="N > 0: the row estimates' spread on N random resampling gather points instead")
     args = ap.parse_args(argv)
     set_quiet(True)
+    if args.tail > 0:
+        t0 = time.perf_counter()
+        rows = [r for rel in args.scenes for r in run_tail(rel, args)]
+        tail_results(args, rows, (time.perf_counter() - t0) / 60)
+        return
     RESULTS.mkdir(parents=True, exist_ok=True)
     cache_path = RESULTS / ".glossy_cache.json"
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}

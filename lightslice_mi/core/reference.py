@@ -149,7 +149,7 @@ def subset_reference(integrator, scene: mi.Scene, subset: PixelSubset, sensor: i
         raise LightsliceError(f"subset reference: subset is {subset.width}x{subset.height}, the film "
                               f"{int(size[0])}x{int(size[1])}")
     rows = _footprint_rows(gp, film, subset)
-    sub = _gather_rows(gp, rows)
+    sub = gather_rows(gp, rows)
     value = sub.emission
     rays = 0
     if vpls is not None and vpls.count and len(rows):
@@ -188,7 +188,7 @@ def _footprint_rows(gp: GatherPoints, film: mi.Film, subset: PixelSubset) -> np.
     return np.flatnonzero(hit)
 
 
-def _gather_rows(gp: GatherPoints, rows: np.ndarray) -> GatherPoints:
+def gather_rows(gp: GatherPoints, rows: np.ndarray) -> GatherPoints:
     """The gather points ``rows`` as a GatherPoints of their own (camera region kept: same clamp)."""
     idx = mi.UInt32(rows.astype(np.uint32))
     data = {}
