@@ -26,7 +26,6 @@ from lightslice_mi.lightslice.resampling import (
     candidates_for,
     lobe_widths,
     resample_eval,
-    vpl_power,
 )
 from lightslice_mi.lightslice.slicing import INVALID_SLICE
 
@@ -119,7 +118,7 @@ def _solve(A: TransportMatrix, seed: int, res: Resampling, columns: int = 40):
     initial = cluster_columns(reduced.R, columns // 3, seed)
     glossy = glossy_without_cone(A.gp, None)
     clusters, _ = refine_slices(reduced.R, slices, initial, columns, 8, seed, res.slots(A.gp.spp), 0.8,
-                                res.defensive_draws(A.gp.spp, vpl_power(A)))
+                                res.defensive_draws(A))
     estimate, _ = reconstruct(A, slices, clusters, glossy, res, None, seed, {})
     return np.asarray(estimate, np.float64).T, glossy, reduced
 

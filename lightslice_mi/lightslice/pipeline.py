@@ -44,7 +44,7 @@ from lightslice_mi.lightslice.lobes import (
 from lightslice_mi.lightslice.planning import use_luminance
 from lightslice_mi.lightslice.refinement import PerSliceClusters, SliceSubset, refine_clusters, refine_subset
 from lightslice_mi.lightslice.representatives import DefensiveDraws
-from lightslice_mi.lightslice.resampling import COMPACT, DEFENSIVE, Resampling, resample, vpl_power
+from lightslice_mi.lightslice.resampling import COMPACT, DEFENSIVE, Resampling, resample
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
     Slices,
@@ -398,7 +398,7 @@ def slice_stages(A: TransportMatrix, g: GlobalStages, settings: Settings, seed: 
     with timed(times, "refinement", A.progress):
         clusters, k = refine_slices(g.reduced.R, g.slices, g.initial, settings.columns, settings.neighbors,
                                     seed, g.res.slots(A.gp.spp), settings.local_share,
-                                    g.res.defensive_draws(A.gp.spp, vpl_power(A)))
+                                    g.res.defensive_draws(A))
     release_memory()
     estimate, lobe_pairs = reconstruct(A, g.slices, clusters, g.glossy, g.res, g.lobes, seed, times)
     return SliceEstimate(estimate, clusters.num_clusters, k, lobe_pairs, clusters.stats, clusters)
@@ -471,7 +471,7 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     with timed(times, "refinement"):
         clusters = refine_subset(mi.TensorXf(task.rows), task.local_rows, task.subset, mi.UInt32(task.assign),
                                  settings.columns, seed, res.slots(gp.spp), settings.local_share,
-                                 res.defensive_draws(gp.spp, vpl_power(A)))
+                                 res.defensive_draws(A))
     release_memory()
     estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times)
     values = np.asarray(dr.gather(type(estimate), estimate, mi.UInt32(task.gather_points)))

@@ -52,84 +52,90 @@ class DefensiveDraws:
 
 
 class _Clusters(NamedTuple):
-    """The (slice, cluster) pairs of a batch that get representatives: batch slice, cluster, first
-    position of its range, its length, its output slot."""
+    """The (slice, cluster) pairs of a batch that get representatives: the first position of each
+    one's range and its length, its random key, and its first output slot."""
 
-    bi: np.ndarray
-    ki: np.ndarray
     start: np.ndarray
     length: np.ndarray
-    slot: np.ndarray
+    key: np.ndarray
+    out_base: np.ndarray
 
 
-def _cluster_totals(Pin: mi.UInt64, B: int, ncl_max: int, exists: np.ndarray, st: np.ndarray,
-                    ln: np.ndarray, base_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+class _Cdf(NamedTuple):
+    """An integer cdf over the batch's positions (inclusive prefix sums ``P``, restarting per slice)
+    with, per cluster of :class:`_Clusters`, the prefix before its range and its total."""
+
+    P: mi.UInt64
+    beg: np.ndarray
+    total: np.ndarray
+
+
+def _cluster_totals(Pin: mi.UInt64, exists: np.ndarray, st: np.ndarray, ln: np.ndarray,
+                    base_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(prefix before, sum over the range) of every (slice, cluster) of the inclusive prefix sums
     ``Pin``."""
     end_pos = base_pos + np.maximum(ln, 1) - 1
     P_end = to_np(dr.gather(mi.UInt64, Pin, u32(end_pos.reshape(-1)))).astype(np.uint64)
-    P_end = P_end.reshape(B, ncl_max)
+    P_end = P_end.reshape(exists.shape)
     P_beg = to_np(dr.gather(mi.UInt64, Pin, u32(np.maximum(base_pos - 1, 0).reshape(-1))))
-    P_beg = P_beg.astype(np.uint64)
-    P_beg = np.where(st > 0, P_beg.reshape(B, ncl_max), np.uint64(0))
+    P_beg = np.where(st > 0, P_beg.astype(np.uint64).reshape(exists.shape), np.uint64(0))
     Wc = np.where(exists & (ln > 0), P_end - P_beg, np.uint64(0)).astype(np.uint64)
     return P_beg, Wc
 
 
-def _draw(batch, Pin: mi.UInt64, beg_np: np.ndarray, wcl_np: np.ndarray, cl: _Clusters,
-          key_np: np.ndarray, out_base: np.ndarray, ts: np.ndarray, num_reps: int, stratified: bool,
-          out_col: mi.UInt32, out_w: mi.Float, mix=None) -> None:
-    """Draw slots ``ts`` of the clusters ``cl`` by inverting the integer cdf ``Pin`` (or, with
-    ``mix`` = (Pin_p, beg_p, wcl_p, b), the mixture of :class:`DefensiveDraws`: the power cdf with
-    probability b) and write column and inverse probability to ``out_col`` / ``out_w``."""
+def _draw(batch, cl: _Clusters, cdf: _Cdf, ts: np.ndarray, num_reps: int, stratified: bool,
+          out_col: mi.UInt32, out_w: mi.Float, power: _Cdf | None = None, share: float = 0.0) -> None:
+    """Draw slots ``ts`` of the clusters ``cl`` by inverting ``cdf`` (or, with ``power``, the mixture
+    of :class:`DefensiveDraws`: the power cdf with probability ``share``) and write column and
+    inverse probability to ``out_col`` / ``out_w``."""
     gl, n = batch.gl, batch.n
     T = len(ts)
-    L = len(cl.bi) * T
+    L = len(cl.start) * T
     if L == 0:
         return
     lane = dr.arange(mi.UInt32, L)
     cidx = lane // T
     t = dr.gather(mi.UInt32, u32(ts), lane - cidx * T)
-    key = dr.gather(mi.UInt64, mi.UInt64(key_np), cidx)
+    key = dr.gather(mi.UInt64, mi.UInt64(cl.key), cidx)
     if stratified:
         uu = uniform64(key, batch.seed) + mi.Float64(t) * dr.opaque(mi.Float64, 1.0 / num_reps)
         uu = dr.select(uu >= 1.0, uu - 1.0, uu)
     else:
         uu = uniform64(key | mi.UInt64(t), batch.seed)
-    beg = dr.gather(mi.UInt64, mi.UInt64(beg_np), cidx)
-    wcl = dr.gather(mi.UInt64, mi.UInt64(wcl_np), cidx)
+    beg = dr.gather(mi.UInt64, mi.UInt64(cdf.beg), cidx)
+    wcl = dr.gather(mi.UInt64, mi.UInt64(cdf.total), cidx)
     start_l = dr.gather(mi.UInt32, u32(cl.start), cidx)
     len_l = dr.gather(mi.UInt32, u32(cl.length), cidx)
-    if mix is None:
-        use_p = dr.zeros(mi.Bool, L)
+    Pin = cdf.P
+    if power is None:
         c_beg, c_wcl = beg, wcl
     else:
-        Pin_p, bp_np, wp_np = mix[:3]
-        beg_p = dr.gather(mi.UInt64, mi.UInt64(bp_np), cidx)
-        wcl_p = dr.gather(mi.UInt64, mi.UInt64(wp_np), cidx)
+        Pin_p = power.P
+        beg_p = dr.gather(mi.UInt64, mi.UInt64(power.beg), cidx)
+        wcl_p = dr.gather(mi.UInt64, mi.UInt64(power.total), cidx)
         # a cluster without power keeps p: its b is 0
-        b = dr.select(wcl_p > 0, dr.opaque(mi.Float64, mix[3]), 0.0)
+        b = dr.select(wcl_p > 0, dr.opaque(mi.Float64, share), 0.0)
         use_p = uu < b
         uu = dr.select(use_p, uu / b, (uu - b) / (1.0 - b))
         c_beg, c_wcl = dr.select(use_p, beg_p, beg), dr.select(use_p, wcl_p, wcl)
     off = dr.minimum(mi.UInt64(dr.floor(uu * mi.Float64(c_wcl))), c_wcl - 1)
     target = c_beg + off
 
-    def cdf(k):
+    def at(k):
         ok = k < len_l
-        if mix is None:
+        if power is None:
             return dr.gather(mi.UInt64, Pin, start_l + k, ok)
         return dr.select(use_p, dr.gather(mi.UInt64, Pin_p, start_l + k, ok & use_p),
                          dr.gather(mi.UInt64, Pin, start_l + k, ok & ~use_p))
 
-    kf = dr.binary_search(0, n, lambda k: (k < len_l) & (cdf(k) <= target))
+    kf = dr.binary_search(0, n, lambda k: (k < len_l) & (at(k) <= target))
     kf = dr.minimum(kf, len_l - 1)
     j = start_l + kf
     prev = dr.select(kf > 0, dr.gather(mi.UInt64, Pin, j - 1, kf > 0), beg)
     width = dr.gather(mi.UInt64, Pin, j) - prev
     # weight = sum_C q / q_j: exactly the inverse of the probability with which j was drawn,
     # so the estimator is unbiased (q_j ~ ||R_j||, sum_C q ~ sum_{p in C} ||R_p||)
-    if mix is None:
+    if power is None:
         wgt = dr.select(width > 0, mi.Float64(wcl) / mi.Float64(width), 0.0)
     else:
         prev_p = dr.select(kf > 0, dr.gather(mi.UInt64, Pin_p, j - 1, kf > 0), beg_p)
@@ -138,7 +144,7 @@ def _draw(batch, Pin: mi.UInt64, beg_np: np.ndarray, wcl_np: np.ndarray, cl: _Cl
               + b * mi.Float64(width_p) / dr.maximum(mi.Float64(wcl_p), 1.0))
         wgt = dr.select(pj > 0, dr.rcp(pj), 0.0)
     col = dr.gather(mi.UInt32, gl.order, dr.gather(mi.UInt32, batch.state_q, j))
-    out_slot = dr.gather(mi.UInt32, u32(out_base), cidx) + t
+    out_slot = dr.gather(mi.UInt32, u32(cl.out_base), cidx) + t
     dr.scatter(out_col, col, out_slot)
     dr.scatter(out_w, mi.Float(wgt), out_slot)
     dr.eval(out_col, out_w)
@@ -193,7 +199,7 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
     st = np.where(exists, batch.fstart[:, :ncl_max], 0)
     ln = np.where(exists, batch.len[:, :ncl_max], 0)
     base_pos = np.arange(B)[:, None] * n + st
-    P_beg, Wc = _cluster_totals(Pin, B, ncl_max, exists, st, ln, base_pos)
+    P_beg, Wc = _cluster_totals(Pin, exists, st, ln, base_pos)
     has_rep = Wc > 0
     num_cl = has_rep.sum(1)
     if (num_cl > c_max).any():
@@ -201,26 +207,20 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
             f"refine_clusters: internal error, {num_cl.max()} clusters > c_max = {c_max}")
     slot_of = np.cumsum(has_rep, axis=1) - 1
     bi, ki = np.nonzero(has_rep)
-    if len(bi) == 0:
-        batch.stats["t_reps"] += time.perf_counter() - t2
-        return num_cl
-    cl = _Clusters(bi, ki, base_pos[bi, ki], ln[bi, ki], slot_of[bi, ki])
-    key_np = ((batch.ids_b[bi].astype(np.uint64) << np.uint64(40)) | (ki.astype(np.uint64) << np.uint64(16)))
-    out_base = (batch.slices_b[bi] * c_max + cl.slot) * num_reps
+    key = (batch.ids_b[bi].astype(np.uint64) << np.uint64(40)) | (ki.astype(np.uint64) << np.uint64(16))
+    out_base = (batch.slices_b[bi] * c_max + slot_of[bi, ki]) * num_reps
+    cl = _Clusters(base_pos[bi, ki], ln[bi, ki], key, out_base)
+    cdf = _Cdf(Pin, P_beg[bi, ki], Wc[bi, ki])
     lo, hi = (defensive.lo, defensive.hi) if defensive is not None else (num_reps, num_reps)
-    plain = np.r_[0:lo, hi:num_reps]
-    _draw(batch, Pin, P_beg[bi, ki], Wc[bi, ki], cl, key_np, out_base, plain, num_reps, stratified,
-          out_col, out_w)
-    if hi > lo:
-        pq = dr.gather(mi.UInt64, power_q, batch.state_q)
-        Pin_p = dr.block_prefix_sum(pq, n, exclusive=False)
+    _draw(batch, cl, cdf, np.r_[0:lo, hi:num_reps], num_reps, stratified, out_col, out_w)
+    if hi > lo and len(bi):
+        Pin_p = dr.block_prefix_sum(dr.gather(mi.UInt64, power_q, batch.state_q), n, exclusive=False)
         dr.eval(Pin_p)
-        Pb_p, Wc_p = _cluster_totals(Pin_p, B, ncl_max, exists, st, ln, base_pos)
-        _draw(batch, Pin, P_beg[bi, ki], Wc[bi, ki], cl, key_np, out_base, np.arange(lo, hi), num_reps,
-              stratified, out_col, out_w, (Pin_p, Pb_p[bi, ki], Wc_p[bi, ki], defensive.share))
+        Pb_p, Wc_p = _cluster_totals(Pin_p, exists, st, ln, base_pos)
+        _draw(batch, cl, cdf, np.arange(lo, hi), num_reps, stratified, out_col, out_w,
+              _Cdf(Pin_p, Pb_p[bi, ki], Wc_p[bi, ki]), defensive.share)
     batch.stats["t_reps"] += time.perf_counter() - t2
     return num_cl
-
 
 
 def shrink_slots(col: mi.UInt32, wgt: mi.Float, r: int, c_alloc: int, c_max: int, s: int):

@@ -123,10 +123,10 @@ class Resampling:
         are drawn apart), the candidates, then the scouts."""
         return self.first_candidate(spp) + spp * self.draws + self.scouts
 
-    def defensive_draws(self, spp: int, power: mi.Float) -> DefensiveDraws | None:
-        """The candidates' slots drawn from the defensive mixture with the VPLs' ``power``, or None."""
-        lo = self.first_candidate(spp)
-        return DefensiveDraws(power, self.defensive, lo, lo + spp * self.draws) if lo else None
+    def defensive_draws(self, A: TransportMatrix) -> DefensiveDraws | None:
+        """The candidates' slots drawn from the defensive mixture with the power of A's VPLs, or None."""
+        lo = self.first_candidate(A.gp.spp)
+        return DefensiveDraws(vpl_power(A), self.defensive, lo, lo + A.gp.spp * self.draws) if lo else None
 
 
 @dataclass(frozen=True)
