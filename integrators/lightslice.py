@@ -15,8 +15,10 @@ from lightslice_mi.core.stats import timed
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES, VPL_LOBE_SAMPLES
+from lightslice_mi.lightslice.near_field import NEAR_FIELD
 from lightslice_mi.lightslice.pipeline import (
     GLOSSY_STAGES,
+    NEAR_STAGES,
     LightSliceResult,
     Settings,
     global_stages,
@@ -74,6 +76,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
              "follows the VPLs' power within the cluster instead of the representatives' distribution, so\n"
              "that no candidate in the gather point's lobe has a vanishing probability (see above); 0 =\n"
              "the candidates are the shared representatives.", 0.0, 1.0, high_open=True),
+        Prop("near_field", float, NEAR_FIELD, "Radius, in units of the distance clamp d_min, within which\n"
+             "every gather point sums its positional VPLs exactly, apart from its clusters (see above);\n"
+             "0 = none.", 0.0, 64.0),
     )
     __doc__ = r"""LightSlice: the paper's five stages (Figure 2) on the shared transport matrix A.
 
@@ -141,7 +146,8 @@ class LightSliceIntegrator(ManyLightsIntegrator):
 
     plugin_name = "lightslice"
     STAGES = {"slicing": 0.5, "slice_sampling": 2.0, "lobe_setup": 0.5, "initial_clustering": 0.5,
-              "refinement": 2.0, "reconstruction": 8.0, **GLOSSY_STAGES}
+              "refinement": 2.0, "reconstruction": 8.0, **GLOSSY_STAGES,
+              **NEAR_STAGES}
 
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)
@@ -173,7 +179,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
                         self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
                         self.lobe_candidates, self.lobe_ring, self.glossy_compact, self.lobe_samples,
-                        self.vpl_lobe_samples, self.glossy_defensive)
+                        self.vpl_lobe_samples, self.glossy_defensive, self.near_field)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

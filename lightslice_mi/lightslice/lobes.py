@@ -675,8 +675,7 @@ def mask_rows(A: TransportMatrix, cones: LobeCones, R: mi.TensorXf, reps: np.nda
               start: np.ndarray, cand: np.ndarray, pred=None) -> tuple[mi.TensorXf, int]:
     """R with R(s, j) = 0 where VPL j lies in the cone of slice s's sampled gather point reps[s],
     and the number of entries zeroed."""
-    cosc = np.asarray(cones.cos)
-    rows = np.nonzero(cosc[reps] < 1.5)[0] if pred is None else np.arange(len(reps))
+    rows = np.nonzero(np.asarray(cones.cos)[reps] < 1.5)[0] if pred is None else np.arange(len(reps))
     n, ch = A.n, R.shape[2]
     flat = R.array
     zeroed = 0

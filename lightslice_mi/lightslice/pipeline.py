@@ -41,6 +41,7 @@ from lightslice_mi.lightslice.lobes import (
     vpl_cone_candidates,
     vpl_lobe_cones,
 )
+from lightslice_mi.lightslice.near_field import NEAR_FIELD, NearField, mask_near, near_field, near_sums
 from lightslice_mi.lightslice.planning import use_luminance
 from lightslice_mi.lightslice.refinement import PerSliceClusters, SliceSubset, refine_clusters, refine_subset
 from lightslice_mi.lightslice.representatives import DefensiveDraws
@@ -80,6 +81,8 @@ class GlobalClusters:
 #: Progress shares of the stages that run only where the frame has glossy gather points or VPLs
 #: (:class:`~lightslice_mi.progress.Progress`; reconstruction: 8).
 GLOSSY_STAGES = {"lobes": 4.0, "vpl_lobes": 1.0, "glossy_resampling": 4.0}
+#: Progress weight of the near-field sums (stage 4c), where ``near_field`` > 0.
+NEAR_STAGES = {"near_field": 1.0}
 
 
 @dataclass
@@ -231,7 +234,8 @@ def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, colum
 
 
 def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
-                         res: Resampling, lobes: LobeSplit | None) -> tuple[PairFn, mi.UInt32]:
+                         res: Resampling, lobes: LobeSplit | None,
+                         near: NearField | None = None) -> tuple[PairFn, mi.UInt32]:
     """Step 5's (gather point, slot) -> (representative, weight, mask) map and its row order
     (:func:`~lightslice_mi.core.kernel.coherent_order` by slice and sample).
 
@@ -262,6 +266,8 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
             ok &= ~in_cone(A, cones, i, j, ok)
         if in_vc is not None:
             ok &= ~in_vc(i, j, ok)
+        if near is not None:
+            ok &= ~near.holds(A, i, j, ok)  # summed exactly by the near field (stage 4c)
         return j, w, ok & (w > 0)
 
     sl_np = np.asarray(slice_id)
@@ -273,19 +279,20 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
 
 def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
                 res: Resampling, lobes: LobeSplit | None, seed: int,
-                times: dict[str, float]) -> tuple[mi.Spectrum, int]:
+                times: dict[str, float], near: NearField | None = None) -> tuple[mi.Spectrum, int]:
     """Step 5: every gather point's sum over its slice's cluster representatives
     (:func:`reconstruction_pairs`); only S's rows of those columns are traced. Then the lobe cones'
-    exact sums, and step 5b: the glossy gather points resample each cluster's candidates by their
-    own lobe (:mod:`~lightslice_mi.lightslice.resampling`). Returns the estimate and the number of
-    lobe pairs."""
+    exact sums, the near fields' exact sums (stage 4c, where ``near``), and step 5b: the glossy
+    gather points resample each cluster's candidates by their own lobe
+    (:mod:`~lightslice_mi.lightslice.resampling`). Returns the estimate and the number of lobe and
+    near-field pairs."""
     gp = A.gp
     c_max, s = clusters.c_max, gp.spp
     slice_id = slices.slice_id
     rep_col, rep_w = clusters.rep_col, clusters.rep_weight
     cones = lobes.cones if lobes is not None else None
     in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
-    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes)
+    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes, near)
     with timed(times, "reconstruction"):
         estimate = A.accumulate_rows(c_max, pairs, order, stage="reconstruction") if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
@@ -302,12 +309,22 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
                                                 only_vpl_cone(A, lobes.vpl_cones, cones),
                                                 budget=lobes.budget, seed=seed, samples=lobes.vpl_samples,
                                                 cones=cones)
+    if near is not None:
+        with timed(times, "near_field", A.progress):
+            def leave(i: mi.UInt32, j: mi.UInt32, active: mi.Bool) -> mi.Bool:
+                # the pairs of the lobe cones, summed above
+                out = in_cone(A, cones, i, j, active) if cones is not None else mi.Bool(False)
+                return out | in_vc(i, j, active) if in_vc is not None else out
+
+            lobe_pairs += near_sums(A, near, np.asarray(slice_id), slices.count, estimate,
+                                    leave if lobes is not None else None)
     if res.active and c_max > 0:
         # the resampled gather points have no cone of their own (glossy_without_cone); a chosen VPL
-        # whose cone holds the gather point is dropped after the choice, the pair being summed above
+        # whose cone holds the gather point is dropped after the choice, the pair being summed above;
+        # a candidate in the near field gets no weight (it would win the choice and be dropped)
         with timed(times, "glossy_resampling"):
             resample(A, glossy, slice_id, rep_col, rep_w, c_max, s, res, seed, estimate, INVALID_SLICE,
-                     exclude=in_vc)
+                     exclude=in_vc, near=near)
     return estimate, lobe_pairs
 
 
@@ -330,6 +347,7 @@ class Settings:
     lobe_samples: int = LOBE_SAMPLES
     vpl_lobe_samples: int = VPL_LOBE_SAMPLES
     glossy_defensive: float = DEFENSIVE
+    near_field: float = NEAR_FIELD
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
@@ -350,6 +368,7 @@ class GlobalStages:
     initial: GlobalClusters
     glossy: np.ndarray
     res: Resampling
+    near: NearField | None = None
 
 
 @dataclass
@@ -377,6 +396,11 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
         if settings.lobes:
             reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates, settings.lobe_ring,
                                          settings.lobe_samples, settings.vpl_lobe_samples)
+    near = near_field(A, settings.near_field)
+    if near is not None:
+        with timed(times, "lobe_setup", A.progress):
+            reduced = Reduced(mask_near(A, near, reduced.R, np.asarray(reduced.reps).astype(np.int64))[0],
+                              reduced.reps)
     with timed(times, "initial_clustering", A.progress):
         initial = cluster_columns(reduced.R, int(round(settings.initial_fraction * settings.columns)), seed)
     # glossy gather points without a lobe cone resample K choices of M candidates per cluster
@@ -386,9 +410,9 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
     if skip is not None:
         runs = {"lobes": lobes is not None and lobes.cones is not None,
                 "vpl_lobes": lobes is not None and lobes.vpl_cones is not None,
-                "glossy_resampling": res.active}
-        skip([s for s in GLOSSY_STAGES if not runs[s]])
-    return GlobalStages(slices, max_size, reduced, lobes, initial, glossy, res)
+                "glossy_resampling": res.active, "near_field": near is not None}
+        skip([s for s in (*GLOSSY_STAGES, *NEAR_STAGES) if not runs[s]])
+    return GlobalStages(slices, max_size, reduced, lobes, initial, glossy, res, near)
 
 
 def slice_stages(A: TransportMatrix, g: GlobalStages, settings: Settings, seed: int,
@@ -400,7 +424,7 @@ def slice_stages(A: TransportMatrix, g: GlobalStages, settings: Settings, seed: 
                                     seed, g.res.slots(A.gp.spp), settings.local_share,
                                     g.res.defensive_draws(A))
     release_memory()
-    estimate, lobe_pairs = reconstruct(A, g.slices, clusters, g.glossy, g.res, g.lobes, seed, times)
+    estimate, lobe_pairs = reconstruct(A, g.slices, clusters, g.glossy, g.res, g.lobes, seed, times, g.near)
     return SliceEstimate(estimate, clusters.num_clusters, k, lobe_pairs, clusters.stats, clusters)
 
 
@@ -473,7 +497,8 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
                                  settings.columns, seed, res.slots(gp.spp), settings.local_share,
                                  res.defensive_draws(A))
     release_memory()
-    estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times)
+    estimate, lobe_pairs = reconstruct(A, slices, clusters, glossy, res, lobes, seed, times,
+                                       near_field(A, settings.near_field))
     values = np.asarray(dr.gather(type(estimate), estimate, mi.UInt32(task.gather_points)))
     est = SliceEstimate(estimate, clusters.num_clusters, task.local_rows.shape[1] - 1, lobe_pairs,
                         clusters.stats)

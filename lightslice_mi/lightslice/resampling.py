@@ -229,9 +229,11 @@ def candidate_slot(base: mi.UInt32, spp: int, M: int, q: mi.UInt32, c) -> mi.UIn
 
 def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: mi.UInt32,
            rep_col: mi.UInt32, rep_w: mi.Float, key: mi.UInt64, salt: int,
-           active: mi.Bool, m_lane: mi.UInt32 | None = None) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
+           active: mi.Bool, m_lane: mi.UInt32 | None = None,
+           skip=None) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
     """One resampled choice of the gather points of ``row`` among M candidates (module docstring),
-    or among the first ``m_lane`` <= M of them per lane.
+    or among the first ``m_lane`` <= M of them per lane. A candidate j with ``skip(j, active)`` gets
+    no weight: the estimate is then of the cluster's sum without those pairs.
 
     Returns (y, value, ray): the cluster's estimate is ``value`` where ``ray`` is unoccluded; the
     gather point's side of A is gathered once, and the chosen element is not evaluated again.
@@ -242,7 +244,10 @@ def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: 
         slot = candidate_slot(slot0, spp, M, q, c)
         j = dr.gather(mi.UInt32, rep_col, slot, active)
         inv_p = dr.gather(mi.Float, rep_w, slot, active)
-        value, ray = A.element_at(row, j, active & (inv_p > 0), visibility=False)
+        ok = active & (inv_p > 0)
+        if skip is not None:
+            ok &= ~skip(j, ok)
+        value, ray = A.element_at(row, j, ok, visibility=False)
         f = luminance(value)
         w = f * inv_p
         wsum = wsum + w
@@ -268,10 +273,12 @@ def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: 
 
 def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, rep_w: mi.Float,
                   c_max: int, spp: int, res: Resampling, seed: int, invalid_slice: int,
-                  exclude=None, spread: ClusterSpread | None = None) -> EvalFn:
+                  exclude=None, spread: ClusterSpread | None = None, near=None) -> EvalFn:
     """The (gather point, lane) -> (estimate, mask) map of :func:`resample`: lane = k K + q for
     cluster k and selection q; the estimate includes the 1 / K of the average. With ``spread``,
-    compact clusters take one candidate (:func:`candidates_for`)."""
+    compact clusters take one candidate (:func:`candidates_for`); with ``near``
+    (:class:`~lightslice_mi.lightslice.near_field.NearField`) the candidates in a gather point's near
+    field get no weight."""
     K, M, S, first = res.K, res.M, res.slots(spp), res.first_candidate(spp)
     salt = stream_key(seed, Stream.GLOSSY_RESAMPLING)
 
@@ -294,7 +301,8 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
             # follows what the slice's rows see), the others' come from the defensive mixture
             shared = mi.Bool(False) if m_lane is None else m_lane == 1
             slot0 += dr.select(shared, 0, dr.opaque(mi.UInt32, first))
-        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, m_lane)
+        skip = None if near is None else (lambda j, act: near.holds(A, i, j, act))
+        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, m_lane, skip)
         if exclude is not None:
             # a pair summed elsewhere (a VPL's lobe cone): the estimate is of A without it, still
             # unbiased (the candidates' weights only need to cover it)
@@ -307,7 +315,7 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
 
 def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col: mi.UInt32,
              rep_w: mi.Float, c_max: int, spp: int, res: Resampling, seed: int, out: mi.Spectrum,
-             invalid_slice: int, stage: str = "glossy_resampling", exclude=None) -> int:
+             invalid_slice: int, stage: str = "glossy_resampling", exclude=None, near=None) -> int:
     """Add every cluster's resampled estimate (K selections of M candidates) to the gather points
     ``gids``; returns the shadow rays traced. Rows are ordered by (slice, sample), as in stage 5:
     neighbouring lanes share their candidates."""
@@ -322,7 +330,7 @@ def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col:
         mode, center, radius = cluster_spread(A, rep_col, rep_w, c_max, S, first)
         spread = ClusterSpread(mode, center, radius, lobe_widths(A.gp, gids))
     evaluate = resample_eval(A, slice_id, rep_col, rep_w, c_max, spp, res, seed, invalid_slice, exclude,
-                             spread)
+                             spread, near)
     before = A.stats.by_stage.get(stage, (0, 0.0))[0]
     A.accumulate(c_max * res.K, None, stage=stage, out=out, order=order, evaluate=evaluate)
     return A.stats.by_stage[stage][0] - before
