@@ -284,8 +284,8 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     (:func:`reconstruction_pairs`); only S's rows of those columns are traced. Then the lobe cones'
     exact sums, the near fields' exact sums (stage 4c, where ``near``), and step 5b: the glossy
     gather points resample each cluster's candidates by their own lobe
-    (:mod:`~lightslice_mi.lightslice.resampling`). Returns the estimate and the number of lobe and
-    near-field pairs."""
+    (:mod:`~lightslice_mi.lightslice.resampling`). Returns the estimate and the number of lobe
+    pairs."""
     gp = A.gp
     c_max, s = clusters.c_max, gp.spp
     slice_id = slices.slice_id
@@ -316,8 +316,9 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
                 out = in_cone(A, cones, i, j, active) if cones is not None else mi.Bool(False)
                 return out | in_vc(i, j, active) if in_vc is not None else out
 
-            lobe_pairs += near_sums(A, near, np.asarray(slice_id), slices.count, estimate,
-                                    leave if lobes is not None else None)
+            # its pairs are counted in the stage's stats (near_field_rays), not as lobe pairs
+            near_sums(A, near, np.asarray(slice_id), slices.count, estimate,
+                      leave if lobes is not None else None)
     if res.active and c_max > 0:
         # the resampled gather points have no cone of their own (glossy_without_cone); a chosen VPL
         # whose cone holds the gather point is dropped after the choice, the pair being summed above;
