@@ -128,8 +128,14 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     share ``glossy_defensive`` of their probability following the VPLs' power (a defensive mixture);
     where a cluster is small, seen from the gather point, against the angle over which its BSDF
     varies there, the gather point takes one candidate, its own representative, instead.
-    Lambertian scenes have none of these and render as without. The measurements behind each default
-    are in ``docs/design.md``.
+    Lambertian scenes have none of these and render as without.
+
+    Every gather point's near field (``near_field``, :mod:`~lightslice_mi.lightslice.near_field`;
+    not in the paper): the positional VPLs within ``near_field`` x d_min of it (d_min the distance
+    clamp) are summed exactly and masked out of R, of its clusters' estimate and of its resampling
+    candidates' weights. A representative stands for its whole cluster, and seen from within a few
+    d_min of it that cluster is far from a point: its term would be a bright blob of the gather
+    points around it. The measurements behind each default are in ``docs/design.md``.
 
 """ + parameter_table(PROPERTIES, BASE_NAMES) + """
     .. tabs::
