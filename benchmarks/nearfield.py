@@ -88,11 +88,17 @@ def near_pairs(x: np.ndarray, rows: np.ndarray, y: np.ndarray, positional: np.nd
     return np.concatenate(pi), np.concatenate(pj), np.concatenate(pd)
 
 
+def subset_pixels(img: np.ndarray, ref) -> tuple[np.ndarray, ...]:
+    """The subset's pixels (x, y), their luminance in ``img`` and in the reference, and their relative
+    error as :func:`~lightslice_mi.core.reference.subset_errors` averages it."""
+    ys, xs = np.nonzero(ref.subset.tile_ids() >= 0)
+    ya, yb = img[ys, xs] @ REC709, ref.image[ys, xs] @ REC709
+    return xs, ys, ya, yb, np.abs(ya - yb) / np.maximum(yb, FLOOR_FRACTION * yb.mean())
+
+
 def tail_shares(img: np.ndarray, ref) -> dict[str, float]:
     """Share of the subset's average relative error carried by its worst pixels."""
-    sel = ref.subset.tile_ids() >= 0
-    ya, yb = img[sel] @ REC709, ref.image[sel] @ REC709
-    rel = np.abs(ya - yb) / np.maximum(yb, FLOOR_FRACTION * yb.mean())
+    rel = subset_pixels(img, ref)[-1]
     cum = np.cumsum(np.sort(rel)[::-1]) / rel.sum()
     return {f"worst {k}": float(cum[k - 1]) for k in (1, 10, 20, 100) if k <= len(cum)} | {
         "median": float(np.median(rel)), "mean": float(rel.mean())}
@@ -165,10 +171,7 @@ def worst_terms(img: np.ndarray, ref, gp, rows: np.ndarray, ii: np.ndarray, term
                 t_dist: np.ndarray, A) -> list[dict]:
     """For the ``WORST`` pixels of the subset: per gather point of theirs in ``rows``, its largest
     cluster term against its exact row sum, and that representative's distance in d_min."""
-    sel = ref.subset.tile_ids() >= 0
-    ys, xs = np.nonzero(sel)
-    ya, yb = img[sel] @ REC709, ref.image[sel] @ REC709
-    rel = np.abs(ya - yb) / np.maximum(yb, FLOOR_FRACTION * yb.mean())
+    xs, ys, ya, yb, rel = subset_pixels(img, ref)
     px = np.floor(np.asarray(gp.pos.x)).astype(np.int64)
     py = np.floor(np.asarray(gp.pos.y)).astype(np.int64)
     lum_term = term.T @ REC709
