@@ -51,6 +51,7 @@ SETTINGS = {
     "resample (default)": {},
     "resample every cluster": {"glossy_compact": 0.0},
     "shared candidates": {"glossy_defensive": 0.0},
+    **{f"lobe thin {q}": {"lobe_thin": q} for q in (1, 2, 4, 8)},
     "defensive 0.25": {"glossy_defensive": 0.25},
     "no near field": {"near_field": 0.0},
     "near field 2": {"near_field": 2.0},

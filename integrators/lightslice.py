@@ -15,6 +15,7 @@ from lightslice_mi.core.stats import timed
 from lightslice_mi.errors import LightsliceError
 from lightslice_mi.io.pictures import matrix_picture, slice_map_picture
 from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES, VPL_LOBE_SAMPLES
+from lightslice_mi.lightslice.lobes import LOBE_THIN
 from lightslice_mi.lightslice.near_field import NEAR_FIELD
 from lightslice_mi.lightslice.pipeline import (
     GLOSSY_STAGES,
@@ -60,6 +61,9 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         Prop("lobe_samples", int, LOBE_SAMPLES, "Pairs evaluated per gather-point lobe cone, drawn by a\n"
              "cheap estimate of their values (unbiased; see above); 0 = every pair, the exact sums.",
              0, 1 << 15),
+        Prop("lobe_thin", int, LOBE_THIN, "With ``lobe_samples`` > 0: a group of lobe cones keeps 1 in\n"
+             "this many of its candidate VPLs outside the inner half of its cones' angle, each then\n"
+             "weighted by it (unbiased; see above); 1 = all.", 1, 64),
         Prop("vpl_lobe_samples", int, VPL_LOBE_SAMPLES, "Pairs evaluated per gather point among those\n"
              "inside glossy VPLs' emission-lobe cones, drawn the same way (unbiased; see above); 0 =\n"
              "every pair, the exact sums.", 0, 1 << 15),
@@ -110,25 +114,27 @@ class LightSliceIntegrator(ManyLightsIntegrator):
     Near-specular gather points (``lobes``, :mod:`~lightslice_mi.lightslice.lobes`; not in the paper,
     whose section 5 names glossy materials as LightSlice's limit): where a gather point's BSDF has a
     narrow lobe, the VPLs inside a cone K_i about its mirror direction are summed apart and LightSlice
-    estimates the rest of the row (R's rows are masked by their gather point's cone, and a
-    representative inside K_i contributes nothing). The same holds transposed for the gather points
-    inside the emission-lobe cone of a glossy VPL. A gather point tests its cone against a list of
-    candidate VPLs and gives each VPL inside a cheap estimate of its value (intensity, its lobe's
-    profile at the VPL's angle, geometry, no ray); ``lobe_samples`` of them are drawn in proportion
-    to it and traced, each weighted by the inverse of its probability (unbiased;
-    :mod:`~lightslice_mi.lightslice.cone_sampling`), and a cone of at most that many VPLs is summed
-    exactly; ``vpl_lobe_samples`` likewise per gather point among the pairs inside VPL cones, by the
-    VPL's lobe instead of the gather point's. With ``lobe_samples = 0`` every pair is traced: the
-    exact sums, which ``lobe_candidates`` can thin to a stratified subset of each list, every q-th
-    candidate from a random first one, each pair weighted q, and ``lobe_ring`` < 1 to the VPLs of
-    the cone's inner half-angle (the lobe's peak) and a coin per VPL outside it, weighted by its
-    inverse. Glossy gather points whose lobe is too wide for a cone choose, ``glossy_samples`` times
-    per cluster, one VPL among ``glossy_candidates`` drawn from the cluster, by their own unshadowed
-    contribution (resampling); the candidates are drawn apart from the shared representatives, a
-    share ``glossy_defensive`` of their probability following the VPLs' power (a defensive mixture);
-    where a cluster is small, seen from the gather point, against the angle over which its BSDF
-    varies there, the gather point takes one candidate, its own representative, instead.
-    Lambertian scenes have none of these and render as without.
+    estimates the rest of the row (R's rows are masked by their gather point's cone, and a representative
+    inside K_i contributes nothing). The same holds transposed for the gather points inside the
+    emission-lobe cone of a glossy VPL. A gather point tests its cone against a list of candidate VPLs and
+    gives each VPL inside a cheap estimate of its value (intensity, its lobe's profile at the VPL's angle,
+    geometry, no ray); ``lobe_samples`` of them are drawn in proportion to it and traced, each weighted by
+    the inverse of its probability (unbiased; :mod:`~lightslice_mi.lightslice.cone_sampling`), and a cone
+    of at most that many VPLs is summed exactly. The list, shared by a group of neighbouring cones, keeps
+    only one in ``lobe_thin`` of its VPLs outside the inner half of the cones' angle, each standing for
+    ``lobe_thin``: the lobe is small there and the VPLs are many. ``vpl_lobe_samples`` likewise per gather
+    point among the pairs inside VPL cones, by the VPL's lobe instead of the gather point's. With
+    ``lobe_samples = 0`` every pair is traced: the exact sums, which ``lobe_candidates`` can thin to a
+    stratified subset of each list, every q-th candidate from a random first one, each pair weighted q,
+    and ``lobe_ring`` < 1 to the VPLs of the cone's inner half-angle (the lobe's peak) and a coin per VPL
+    outside it, weighted by its inverse. Glossy gather points whose lobe is too wide for a cone choose,
+    ``glossy_samples`` times per cluster, one VPL among ``glossy_candidates`` drawn from the cluster, by
+    their own unshadowed contribution (resampling); the candidates are drawn apart from the shared
+    representatives, a share ``glossy_defensive`` of their probability following the VPLs' power (a
+    defensive mixture); where a cluster is small, seen from the gather point, against the angle over which
+    its BSDF varies there, the gather point takes one candidate, its own representative, instead (with
+    ``glossy_samples = 1`` that pair is the reconstruction's, as a diffuse gather point's). Lambertian
+    scenes have none of these and render as without.
 
     Every gather point's near field (``near_field``, :mod:`~lightslice_mi.lightslice.near_field`;
     not in the paper): the positional VPLs within ``near_field`` x d_min of it (d_min the distance
@@ -185,7 +191,7 @@ class LightSliceIntegrator(ManyLightsIntegrator):
         return Settings(self.columns, self.max_slice_size, self.neighbors, self.initial_fraction,
                         self.local_share, self.lobes, self.glossy_samples, self.glossy_candidates,
                         self.lobe_candidates, self.lobe_ring, self.glossy_compact, self.lobe_samples,
-                        self.vpl_lobe_samples, self.glossy_defensive, self.near_field)
+                        self.vpl_lobe_samples, self.glossy_defensive, self.near_field, self.lobe_thin)
 
     def solve(self, A: TransportMatrix, seed: int, stats: dict[str, Any]) -> mi.Spectrum:
         times: dict[str, float] = {}

@@ -11,11 +11,15 @@ from conftest import load, render
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.io import metrics
 from lightslice_mi.lightslice.lobes import (
+    THIN_BIT,
+    Thinning,
+    _cone_bounds,
     cone_candidates,
     cone_groups,
     cone_strata,
     cone_sums,
     decode_lanes,
+    group_candidates,
     grouped_cone_sums,
     grouped_vpl_cone_sums,
     in_cone,
@@ -151,6 +155,31 @@ def test_sampled_cone_sums_are_unbiased():
     assert max(p for _, p in draws) < 0.5 * all_pairs
     _assert_unbiased(draws, exact, gids)
     np.testing.assert_allclose(draws[5][0], sums(samples, 5)[0], rtol=1e-6, atol=1e-9)
+
+
+def test_thinned_sampled_cone_sums_are_unbiased():
+    # The groups' lists keep 1 in 4 candidates outside their inner cones (weight 4): shorter lists,
+    # and the sampled sums' mean over seeds is still the exact cone sum within its standard error.
+    A, sid, cones, start, cand = _staircase_cones()
+    count = len(start) - 1
+    gid, gsl = cone_groups(cones, sid, count)
+    has = gid < len(gsl)
+    bounds = _cone_bounds(A, cones, has, gid[has], len(gsl))
+    full = group_candidates(A, bounds, gsl, start, cand)[1]
+    thinned = group_candidates(A, bounds, gsl, start, cand, Thinning(4, 123, 0))[1]
+    flagged = (thinned & THIN_BIT) != 0
+    assert 0 < flagged.sum() and len(thinned) < len(full)
+    assert np.isin(thinned[~flagged], full).all() and np.isin(thinned[flagged] & (THIN_BIT - 1), full).all()
+
+    def sums(seed: int, thin: int) -> tuple[np.ndarray, int]:
+        out = dr.zeros(mi.Spectrum, A.m)
+        rays = grouped_cone_sums(A, cones, gid, gsl, start, cand, out, seed=seed, samples=16 if thin else 0,
+                                 thin=max(thin, 1))
+        return np.asarray(out).sum(axis=0), rays
+
+    exact, _ = sums(0, 0)
+    gids = np.nonzero(np.asarray(cones.cos) < 1.5)[0]
+    _assert_unbiased([sums(seed, 4) for seed in range(32)], exact, gids)
 
 
 def test_vpl_lobe_split_is_exact():

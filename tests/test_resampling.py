@@ -10,7 +10,7 @@ import pytest
 from conftest import load, render
 
 from lightslice_mi.core.kernel import Row, ShadowRay, TransportMatrix
-from lightslice_mi.lightslice.lobes import glossy_without_cone
+from lightslice_mi.lightslice.lobes import glossy_without_cone, mirror
 from lightslice_mi.lightslice.pipeline import (
     cluster_columns,
     reconstruct,
@@ -177,14 +177,15 @@ def test_compact_clusters_take_one_candidate():
     si = dr.zeros(mi.SurfaceInteraction3f, n)
     si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
     si.wi = mi.Vector3f(0, 0, 1)
-    row = Row(dr.arange(mi.UInt32, n), mi.Bool(True), si, None, None, None, None, None, si, None)
+    axis = si.to_world(mirror(si))
     # (mode, center, radius): along the axis small / wide, off the axis wide, directional small /
     # wide, mixed
     mode = mi.UInt32([1, 1, 1, 2, 2, 0])
     center = mi.Vector3f([0, 0, 10, 0, 0, 0], [0, 0, 0, 0, 0, 0], [10, 10, 1, 1, 1, 10])
     radius = mi.Float([0.1, 1.0, 1.0, 0.01, 0.05, 0.0])
-    spread = ClusterSpread(mode, center, radius, dr.full(mi.Float, 0.1, n))
-    got = np.asarray(candidates_for(row, spread, dr.arange(mi.UInt32, n), 8, 0.25, mi.Bool(True)))
+    spread = ClusterSpread(mode, center, radius, dr.full(mi.Float, 0.1, n), axis)
+    ids = dr.arange(mi.UInt32, n)
+    got = np.asarray(candidates_for(spread, si.p, ids, ids, 8, 0.25, mi.Bool(True)))
     np.testing.assert_array_equal(got, [1, 8, 1, 1, 8, 8])
     assert 0.1 / 10 < 0.25 * 0.1 < 1.0 / 10  # the first two sit on either side of the bound
 

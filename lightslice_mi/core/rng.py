@@ -40,6 +40,7 @@ class Stream(IntEnum):
     LOBE_RING = 0x121C  # coins of the pairs in the outer ring of a lobe cone
     LOBE_SAMPLE = 0x5A3C  # draws of a lobe cone's pairs by their proxy
     VPL_LOBE_SAMPLE = 0x5A3D  # the same for the gather points inside VPLs' emission cones
+    LOBE_THIN = 0x7412  # coins of the candidates a lobe cone group keeps outside its inner cones
 
 
 #: Particle batches per render (the streams PARTICLES .. PARTICLES + PARTICLE_BATCHES - 1).

@@ -46,7 +46,7 @@ from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
-from lightslice_mi.lightslice.lobes import LOBE_ANGLES, LobeCones, inside_vpl_cone, vpl_direction
+from lightslice_mi.lightslice.lobes import LOBE_ANGLES, THIN_BIT, LobeCones, inside_vpl_cone, vpl_direction
 
 #: Least lobe factor F_i, as a fraction of its peak: a floor against a profile that undershoots.
 LOBE_FLOOR = 1e-3
@@ -160,11 +160,22 @@ def vpl_luminance(A: TransportMatrix) -> mi.Float:
     return lum
 
 
+def candidate(cand: mi.UInt32, k: mi.UInt32, thin: int) -> tuple[mi.UInt32, mi.Float]:
+    """VPL and weight of list entry k: q for an entry flagged ``THIN_BIT`` by a ``thin`` = q
+    thinning (:class:`~lightslice_mi.lightslice.lobes.Thinning`), else 1."""
+    j = dr.gather(mi.UInt32, cand, k)
+    if thin <= 1:
+        return j, mi.Float(1.0)
+    flagged = (j & THIN_BIT) != 0
+    return j & (THIN_BIT - 1), dr.select(flagged, dr.opaque(mi.Float, thin), 1.0)
+
+
 def cone_totals(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32, ck_first: mi.UInt32,
-                ck_sum: mi.Float64, ck_hits: mi.UInt32) -> tuple[mi.Float64, mi.UInt32]:
-    """Per gather point, sum_{j in K_i} a(i, j) and |K_i| over its candidates cand[first:last], in
-    list order; the running sum and hit count before every ``CHECKPOINT``-th candidate go to
-    ``ck_sum`` / ``ck_hits`` from ``ck_first`` on (:func:`cone_draws` starts its walks there)."""
+                ck_sum: mi.Float64, ck_hits: mi.UInt32, thin: int = 1) -> tuple[mi.Float64, mi.UInt32]:
+    """Per gather point, sum_{j in K_i} q_j a(i, j) and |K_i| over its candidates cand[first:last]
+    (q_j the entry's weight, :func:`candidate`), in list order; the running sum and hit count before
+    every ``CHECKPOINT``-th candidate go to ``ck_sum`` / ``ck_hits`` from ``ck_first`` on
+    (:func:`cone_draws` starts its walks there)."""
 
     def body(k, total, count):
         local = k - first
@@ -172,8 +183,9 @@ def cone_totals(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32
         pos = ck_first + (local >> CHECKPOINT_BITS)
         dr.scatter(ck_sum, total, pos, at)
         dr.scatter(ck_hits, count, pos, at)
-        hit, a = proxy(dr.gather(mi.UInt32, cand, k))
-        return k + 1, dr.select(hit, total + mi.Float64(a), total), dr.select(hit, count + 1, count)
+        j, q = candidate(cand, k, thin)
+        hit, a = proxy(j)
+        return k + 1, dr.select(hit, total + mi.Float64(q * a), total), dr.select(hit, count + 1, count)
 
     width = dr.width(first)
     state = (mi.UInt32(first), dr.zeros(mi.Float64, width), dr.zeros(mi.UInt32, width))
@@ -183,11 +195,13 @@ def cone_totals(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32
 
 def cone_draws(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32, i: mi.UInt32,
                t: mi.UInt32, exact: mi.Bool, scale: mi.Float64, ck_first: mi.UInt32, ck_count: mi.UInt32,
-               ck_sum: mi.Float64, ck_hits: mi.UInt32, salt: int) -> tuple[mi.UInt32, mi.Float]:
+               ck_sum: mi.Float64, ck_hits: mi.UInt32, salt: int,
+               thin: int = 1) -> tuple[mi.UInt32, mi.Float]:
     """Draw t of gather point i (one lane each; the per-gather-point arguments gathered per lane):
-    ``(j, weight)``. Where its cone has at most S pairs (``exact``) the t-th pair with weight 1, else
-    the pair where the running sum of a(i, .) first exceeds the target (t + u_t) ``scale`` (``scale``
-    = total / S: a stratified draw with p(j) = a(i, j) / total), with weight ``scale`` / a(i, j).
+    ``(j, weight)``. Where its cone has at most S pairs (``exact``) the t-th pair with its entry's
+    weight q_j, else the pair where the running sum of q a(i, .) first exceeds the target (t + u_t)
+    ``scale`` (``scale`` = total / S: a stratified draw with p(j) = q_j a(i, j) / total), with weight
+    q_j / (S p(j)) = ``scale`` / a(i, j).
     The checkpoint before the target is found by bisection and the walk from it redoes
     :func:`cone_totals`' sums in the same order, so it meets the target where the inverse of the
     cumulative sum does."""
@@ -207,32 +221,32 @@ def cone_draws(proxy: Proxy, cand: mi.UInt32, first: mi.UInt32, last: mi.UInt32,
     b, _ = dr.while_loop((dr.zeros(mi.UInt32, dr.width(t)), ck_count - 1), lambda lo, hi: lo < hi, bisect)
     pos = ck_first + b
 
-    def walk(k, c, h, found, j_y, a_y):
-        j = dr.gather(mi.UInt32, cand, k)
+    def walk(k, c, h, found, j_y, a_y, q_y):
+        j, q = candidate(cand, k, thin)
         hit, a = proxy(j)
-        c_new = c + mi.Float64(a)
+        c_new = c + mi.Float64(q * a)
         here = hit & dr.select(exact, h == t, c_new > target)
         return (k + 1, dr.select(hit, c_new, c), dr.select(hit, h + 1, h), here,
-                dr.select(hit, j, j_y), dr.select(hit, a, a_y))
+                dr.select(hit, j, j_y), dr.select(hit, a, a_y), dr.select(hit, q, q_y))
 
     width = dr.width(t)
     state = (first + (b << CHECKPOINT_BITS), dr.gather(mi.Float64, ck_sum, pos),
              dr.gather(mi.UInt32, ck_hits, pos), dr.zeros(mi.Bool, width), dr.zeros(mi.UInt32, width),
-             dr.zeros(mi.Float, width))
+             dr.zeros(mi.Float, width), dr.zeros(mi.Float, width))
     # a target the rounded running sum never reaches ends on the last pair, as the inverse does
-    _, _, _, _, j, a = dr.while_loop(state, lambda k, c, h, found, *_: ~found & (k < last), walk)
-    weight = dr.select(exact, 1.0, mi.Float(scale / mi.Float64(dr.maximum(a, 1e-30))))
+    _, _, _, _, j, a, q = dr.while_loop(state, lambda k, c, h, found, *_: ~found & (k < last), walk)
+    weight = dr.select(exact, q, mi.Float(scale / mi.Float64(dr.maximum(a, 1e-30))))
     return j, dr.select(a > 0.0, weight, 0.0)
 
 
 def sample_cones(A: TransportMatrix, proxy_for: ProxyFor, group: np.ndarray, g_start: np.ndarray,
                  g_cand: np.ndarray, gids: np.ndarray, out: mi.Spectrum, samples: int, seed: int,
-                 stage: str = "lobes", stream: Stream = Stream.LOBE_SAMPLE) -> int:
+                 stage: str = "lobes", stream: Stream = Stream.LOBE_SAMPLE, thin: int = 1) -> int:
     """Add each cone's estimated sum (module docstring) to ``out[i]`` for the cone gather points
     ``gids``, whose group ``group[i]`` has the candidates ``g_cand[g_start[k]:g_start[k + 1]]``
     (:func:`~lightslice_mi.lightslice.lobes.group_candidates`); returns the shadow rays traced.
     ``proxy_for`` gives the cones and a(i, j) (:func:`gp_proxy`, :func:`vpl_proxy`), ``stream`` the
-    draws' random stream.
+    draws' random stream, ``thin`` the lists' thinning (:func:`candidate`).
 
     No pair is stored: a lane per gather point walks its list once for the totals and checkpoints
     (:func:`cone_totals`; lanes by group, so neighbouring lanes read the same VPLs), then a lane per
@@ -253,7 +267,7 @@ def sample_cones(A: TransportMatrix, proxy_for: ProxyFor, group: np.ndarray, g_s
     try:
         for b0, b1 in checkpoint_launches(n_ck):
             rays += _sample_launch(A, proxy_for, cand, gids[b0:b1], g_start[grp[b0:b1]],
-                                   g_start[grp[b0:b1] + 1], n_ck[b0:b1], out, S, key)
+                                   g_start[grp[b0:b1] + 1], n_ck[b0:b1], out, S, key, thin)
     finally:
         if old_block is not None:
             set_llvm_block_size(old_block)
@@ -277,14 +291,14 @@ def checkpoint_launches(n_ck: np.ndarray) -> list[tuple[int, int]]:
 
 def _sample_launch(A: TransportMatrix, proxy_for: ProxyFor, cand: mi.UInt32, gids: np.ndarray,
                    first_np: np.ndarray, last_np: np.ndarray, n_ck: np.ndarray, out: mi.Spectrum, S: int,
-                   salt: int) -> int:
+                   salt: int, thin: int) -> int:
     """:func:`sample_cones` for one launch of gather points; returns the shadow rays traced."""
     i = mi.UInt32(gids.astype(np.uint32))
     first, last = mi.UInt32(first_np.astype(np.uint32)), mi.UInt32(last_np.astype(np.uint32))
     ck0 = np.concatenate([[0], np.cumsum(n_ck)[:-1]])
     ck_first = mi.UInt32(ck0.astype(np.uint32))
     ck_sum, ck_hits = dr.zeros(mi.Float64, int(n_ck.sum())), dr.zeros(mi.UInt32, int(n_ck.sum()))
-    total, count = cone_totals(proxy_for(i), cand, first, last, ck_first, ck_sum, ck_hits)
+    total, count = cone_totals(proxy_for(i), cand, first, last, ck_first, ck_sum, ck_hits, thin)
     dr.eval(total, count, ck_sum, ck_hits)
     count_np = np.asarray(count).astype(np.int64)
     draws = np.where(count_np <= S, count_np, S)
@@ -300,7 +314,7 @@ def _sample_launch(A: TransportMatrix, proxy_for: ProxyFor, cand: mi.UInt32, gid
     ck_count = mi.UInt32(n_ck.astype(np.uint32))
     f_g, l_g, c0_g, cn_g = (dr.gather(mi.UInt32, v, g) for v in (first, last, ck_first, ck_count))
     j, weight = cone_draws(proxy_for(ii), cand, f_g, l_g, ii, t, exact, scale, c0_g, cn_g, ck_sum, ck_hits,
-                           salt)
+                           salt, thin)
     dr.eval(j, weight)
     value = A.element(ii, j, weight > 0.0) * weight
     dr.scatter_reduce(dr.ReduceOp.Add, out, dr.select(dr.isfinite(value), value, 0.0), ii)

@@ -55,6 +55,7 @@ from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream, numpy_rng, pair_uniform
 from lightslice_mi.core.vpl import VPLKind
+from lightslice_mi.lightslice.arrays import stream_key, uniform32
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
 LOBE_ANGLES = (0.02, 0.04, 0.06, 0.09, 0.13)
@@ -80,6 +81,11 @@ CONE_GROUP = 16
 SUPER_GROUP = 4
 #: Group x slice-candidate tests per batch of :func:`grouped_cone_sums` (its lists: <= 4 bytes each).
 GROUP_LIST_TESTS = 1 << 27
+#: Default of the ``lightslice`` plugin's ``lobe_thin``: the sampled cone sums keep 1 in q of a
+#: group's candidates outside the inner ``RING_INNER`` of its cones' angle (:func:`group_candidates`).
+LOBE_THIN = 4
+#: Flag of a thinned candidate (weight q) in a group's list; VPL indices stay below it.
+THIN_BIT = 1 << 31
 
 
 @dataclass
@@ -298,12 +304,28 @@ def super_groups(group_slice: np.ndarray, size: int = SUPER_GROUP) -> np.ndarray
     return runs(group_slice, size)
 
 
+@dataclass(frozen=True)
+class Thinning:
+    """The sampled cone sums' thinning of a batch of groups (:func:`group_candidates`): keep 1 in
+    ``q`` candidates outside the inner cones, by a coin keyed (first + group, VPL) with ``salt``."""
+
+    q: int
+    salt: int
+    first: int
+
+
 def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray, start: np.ndarray,
-                     cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                     cand: np.ndarray, thin: Thinning | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per group of :func:`cone_groups` (``bounds``: its :func:`_cone_bounds`, ``group_slice``: its
     slice), the slice's candidates (``start``, ``cand``: :func:`cone_candidates`) that can lie in one
     of the group's cones, by the same bound on the group's cones: a second, tighter filter, so that
-    each gather point is tested against fewer VPLs. Returns a CSR like :func:`cone_candidates`'s."""
+    each gather point is tested against fewer VPLs. Returns a CSR like :func:`cone_candidates`'s.
+
+    With ``thin``, a candidate outside the same bound on the inner cones (half-angle ``RING_INNER``
+    x the widest) is kept only with probability 1 / q, flagged by ``THIN_BIT``: it then stands for q
+    (unbiased: every pair of a cone is in the list with a known probability). Seen from a gather
+    point, a narrow lobe's value falls steeply outside its core, while the VPLs there are the most
+    numerous: most of the list, little of the cone's sum."""
     count = len(group_slice)
     if count == 0 or len(cand) == 0:
         return np.zeros(count + 1, np.int64), np.zeros(0, np.uint32)
@@ -312,37 +334,59 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
     a_d = mi.Vector3f(*(a[:, k].astype(np.float32) for k in range(3)))
     # float32 rounding: a margin on every bound keeps the filter a superset of the exact test
     rho_d = mi.Float((rho * (1 + 1e-5) + 1e-6).astype(np.float32))
-    lim = beta + theta + 1e-3
-    cos_d, sin_d = mi.Float(np.cos(lim).astype(np.float32)), mi.Float(np.sin(lim).astype(np.float32))
-    wide_d = mi.Bool(lim >= np.pi)
+
+    def limits(lim: np.ndarray) -> tuple[mi.Float, mi.Float, mi.Bool]:
+        return (mi.Float(np.cos(lim).astype(np.float32)), mi.Float(np.sin(lim).astype(np.float32)),
+                mi.Bool(lim >= np.pi))
+
+    outer = limits(beta + theta + 1e-3)
+    inner = limits(beta + RING_INNER * theta + 1e-3) if thin is not None else None
     vp = A.vpls
 
-    def may_hit(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
-        # angle(d, a) <= lim + asin(rho / |d|), compared as cosines: cos(lim + spread) by the sum rule
+    def view(g: mi.UInt32, j: mi.UInt32):
         c = dr.gather(mi.Point3f, c_d, g)
         ax = dr.gather(mi.Vector3f, a_d, g)
         rho_g = dr.gather(mi.Float, rho_d, g)
-        cl, sl = dr.gather(mi.Float, cos_d, g), dr.gather(mi.Float, sin_d, g)
         is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
         d = dr.select(is_dir, dr.gather(mi.Vector3f, vp.n, j), dr.gather(mi.Point3f, vp.p, j) - c)
         dist2 = dr.squared_norm(d)
         s_sp = dr.select(is_dir, 0.0, dr.minimum(rho_g * rho_g / dr.maximum(dist2, 1e-30), 1.0))
+        return d, ax, dist2, s_sp, ~is_dir & (dist2 <= rho_g * rho_g)
+
+    def within(g: mi.UInt32, lims: tuple, d, ax, dist2, s_sp, close) -> mi.Bool:
+        # angle(d, a) <= lim + asin(rho / |d|), compared as cosines: cos(lim + spread) by the sum rule
+        cos_d, sin_d, wide_d = lims
+        cl, sl = dr.gather(mi.Float, cos_d, g), dr.gather(mi.Float, sin_d, g)
         c_sp = dr.sqrt(1.0 - s_sp)  # cos of the spread; s_sp is its sin squared
         wide = dr.gather(mi.Bool, wide_d, g) | (cl <= -c_sp)  # lim + spread >= pi
         inside = dr.dot(d, ax) >= (cl * c_sp - sl * dr.sqrt(s_sp)) * dr.sqrt(dist2)
-        return inside | wide | (~is_dir & (dist2 <= rho_g * rho_g))
+        return inside | wide | close
 
-    return filter_lists(A, group_slice, start, cand, may_hit)
+    def may_hit(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+        v = view(g, j)
+        hit = within(g, outer, *v)
+        if thin is None:
+            return hit
+        key = (mi.UInt64(g + dr.opaque(mi.UInt32, thin.first)) << 32) | mi.UInt64(j)
+        coin = uniform32(key, thin.salt) * dr.opaque(mi.Float, thin.q) < 1.0
+        return hit & (coin | within(g, inner, *v))
+
+    def thinned(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+        return ~within(g, inner, *view(g, j))
+
+    return filter_lists(A, group_slice, start, cand, may_hit, thinned if thin is not None else None)
 
 
 def filter_lists(A: TransportMatrix, group_slice: np.ndarray, start: np.ndarray, cand: np.ndarray,
-                 keep) -> tuple[np.ndarray, np.ndarray]:
+                 keep, flag=None) -> tuple[np.ndarray, np.ndarray]:
     """Per group g, the candidates j of its slice ``group_slice[g]`` (the CSR ``start``, ``cand``)
-    with ``keep(g, j)``, as a CSR over the groups in the candidates' order."""
+    with ``keep(g, j)``, as a CSR over the groups in the candidates' order; with ``flag(g, j)``
+    true a kept candidate is stored as j | ``THIN_BIT``."""
     count = len(group_slice)
     g_start = np.zeros(count + 1, np.int64)
     hits_g, hits_j = [], []
-    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep):
+    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep,
+                              flag=flag):
         hits_g.append(np.asarray(g, np.int64))
         hits_j.append(np.asarray(j, np.uint32))
     if not hits_g:
@@ -443,14 +487,15 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
 
 
 def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gslice: np.ndarray,
-               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None
-               ) -> Iterator[tuple[mi.UInt32, ...]]:
+               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None,
+               flag=None) -> Iterator[tuple[mi.UInt32, ...]]:
     """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
 
     Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
     candidates of its slice in lanes of at most ``CHUNK``; hits are compressed. With ``strata``
     (``(stride, first)`` per gather point, :func:`cone_strata`) gather point g is tested only against
-    its candidates first[g], first[g] + stride[g], ...
+    its candidates first[g], first[g] + stride[g], ... With ``flag(i, j)``, a yielded j where it
+    holds carries ``THIN_BIT``.
     """
     if len(gids) == 0 or len(cand) == 0:
         return
@@ -482,6 +527,8 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
             j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
             i = dr.gather(mi.UInt32, gid_d, g)
             hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
+            if flag is not None:
+                j = dr.select(flag(i, j), j | THIN_BIT, j)
             dr.schedule(hit, g, i, j)
             idx = dr.compress(hit)
             if dr.width(idx) == 0:
@@ -526,11 +573,13 @@ def cone_strata(ncand: np.ndarray, gids: np.ndarray, budget: int, seed: int,
 
 def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray, group_slice: np.ndarray,
                       start: np.ndarray, cand: np.ndarray, out: mi.Spectrum, stage: str = "lobes",
-                      budget: int = 0, seed: int = 0, ring: float = 1.0, samples: int = 0) -> int:
+                      budget: int = 0, seed: int = 0, ring: float = 1.0, samples: int = 0,
+                      thin: int = 1) -> int:
     """:func:`cone_sums` over the groups of :func:`cone_groups`, with each group's candidates from
     :func:`group_candidates`, in batches of groups (:func:`group_batches`), so the lists held at
     once stay bounded whatever the image size; returns the pair count. ``samples`` > 0 estimates
-    each cone's sum from that many draws instead (:mod:`~lightslice_mi.lightslice.cone_sampling`)."""
+    each cone's sum from that many draws instead (:mod:`~lightslice_mi.lightslice.cone_sampling`),
+    from lists thinned ``thin``-fold outside the inner cones (:class:`Thinning`; 1: all)."""
     count = len(group_slice)
     if count == 0 or len(cand) == 0:
         return 0
@@ -548,12 +597,14 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
         s0, s1 = int(sup[b0]), int(sup[b1 - 1]) + 1
         s_start, s_cand = group_candidates(A, tuple(v[s0:s1] for v in sup_bounds), sup_slice[s0:s1], start,
                                            cand)
+        thinning = (Thinning(thin, stream_key(seed, Stream.LOBE_THIN), b0)
+                    if samples > 0 and thin > 1 else None)
         g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), sup[b0:b1] - s0, s_start,
-                                           s_cand)
+                                           s_cand, thinning)
         del s_start, s_cand
         if samples > 0:
             pairs += cone_sampling.sample_cones(A, proxy_for, local, g_start, g_cand, gids, out, samples,
-                                                seed, stage)
+                                                seed, stage, thin=thin if thinning is not None else 1)
         else:
             pairs += cone_sums(A, cones, local, g_start, g_cand, out, stage, gids=gids, budget=budget,
                                seed=seed, ring=ring)

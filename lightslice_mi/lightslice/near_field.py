@@ -56,8 +56,13 @@ class NearField:
         """Whether VPL j lies in N_i: positional and closer to gather point i than the radius."""
         x = dr.gather(mi.Point3f, A.gp.si.p, i, active)
         y = dr.gather(mi.Point3f, A.vpls.p, j, active)
-        positional = dr.gather(mi.UInt32, A.vpls.kind, j, active) != VPLKind.DIRECTIONAL
-        return mi.Bool(active) & positional & (dr.squared_norm(x - y) < dr.opaque(mi.Float, self.radius ** 2))
+        is_dir = dr.gather(mi.UInt32, A.vpls.kind, j, active) == VPLKind.DIRECTIONAL
+        return mi.Bool(active) & self.holds_at(x, y, is_dir)
+
+    def holds_at(self, x: mi.Point3f, y: mi.Point3f, is_dir: mi.Bool) -> mi.Bool:
+        """:meth:`holds` for a gather point at x and a VPL at y (directional where ``is_dir``), from
+        what the caller has gathered already."""
+        return ~is_dir & (dr.squared_norm(x - y) < dr.opaque(mi.Float, self.radius ** 2))
 
 
 def near_field(A: TransportMatrix, factor: float) -> NearField | None:

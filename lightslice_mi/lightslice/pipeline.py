@@ -26,6 +26,7 @@ from lightslice_mi.core.stats import timed
 from lightslice_mi.lightslice.clustering import column_norms, initial_clusters
 from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES, VPL_LOBE_SAMPLES
 from lightslice_mi.lightslice.lobes import (
+    LOBE_THIN,
     LobeCones,
     cone_candidates,
     cone_groups,
@@ -45,7 +46,16 @@ from lightslice_mi.lightslice.near_field import NEAR_FIELD, NearField, mask_near
 from lightslice_mi.lightslice.planning import use_luminance
 from lightslice_mi.lightslice.refinement import PerSliceClusters, SliceSubset, refine_clusters, refine_subset
 from lightslice_mi.lightslice.representatives import DefensiveDraws
-from lightslice_mi.lightslice.resampling import COMPACT, DEFENSIVE, Resampling, resample
+from lightslice_mi.lightslice.resampling import (
+    COMPACT,
+    DEFENSIVE,
+    ClusterSpread,
+    Resampling,
+    candidates_for,
+    cluster_spreads,
+    resample,
+    shares_compact,
+)
 from lightslice_mi.lightslice.slicing import (
     INVALID_SLICE,
     Slices,
@@ -113,6 +123,9 @@ class LobeSplit:
     samples: int = 0
     #: the same per gather point for the pairs inside VPL cones
     vpl_samples: int = 0
+    #: the sampled cone sums' thinning outside the inner cones
+    #: (:class:`~lightslice_mi.lightslice.lobes.Thinning`; 1: none)
+    thin: int = 1
 
     def in_vpl_cone(self, A: TransportMatrix):
         vc = self.vpl_cones
@@ -170,7 +183,7 @@ def sample_slices(A: TransportMatrix, slices: Slices, seed: int, num_neighbors: 
 
 
 def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float = 1.0,
-               samples: int = 0, vpl_samples: int = 0) -> LobeSplit | None:
+               samples: int = 0, vpl_samples: int = 0, thin: int = 1) -> LobeSplit | None:
     """Near-specular cones (:mod:`lightslice_mi.lightslice.lobes`) of gather points and of VPLs, with
     each slice's candidate VPLs (a slice's lists depend on its own gather points only); None where the
     scene has no such lobes."""
@@ -181,7 +194,7 @@ def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float 
         return None
     r = slices.count
     split = LobeSplit(cones, vc, np.asarray(slices.slice_id).astype(np.int64), budget=budget, ring=ring,
-                      samples=samples, vpl_samples=vpl_samples)
+                      samples=samples, vpl_samples=vpl_samples, thin=thin)
     if cones is not None:
         split.c_start, split.cand = cone_candidates(A, cones, split.slice_ids, r)
         split.group_id, split.group_slice = cone_groups(cones, split.slice_ids, r)
@@ -192,10 +205,10 @@ def lobe_lists(A: TransportMatrix, slices: Slices, budget: int = 0, ring: float 
 
 
 def split_lobes(A: TransportMatrix, slices: Slices, reduced: Reduced, budget: int = 0, ring: float = 1.0,
-                samples: int = 0, vpl_samples: int = 0) -> tuple[Reduced, LobeSplit | None]:
+                samples: int = 0, vpl_samples: int = 0, thin: int = 1) -> tuple[Reduced, LobeSplit | None]:
     """:func:`lobe_lists`, and R without the VPLs in each row's gather-point cone or whose VPL cone
     holds it."""
-    split = lobe_lists(A, slices, budget, ring, samples, vpl_samples)
+    split = lobe_lists(A, slices, budget, ring, samples, vpl_samples, thin)
     if split is None:
         return reduced, None
     reps_np = np.asarray(reduced.reps).astype(np.int64)
@@ -235,12 +248,16 @@ def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, colum
 
 def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
                          res: Resampling, lobes: LobeSplit | None,
-                         near: NearField | None = None) -> tuple[PairFn, mi.UInt32]:
+                         near: NearField | None = None,
+                         spread: ClusterSpread | None = None) -> tuple[PairFn, mi.UInt32]:
     """Step 5's (gather point, slot) -> (representative, weight, mask) map and its row order
     (:func:`~lightslice_mi.core.kernel.coherent_order` by slice and sample).
 
     Gather point i (sample t = i mod s) of slice S uses the t-th representative of each of S's
-    clusters; the glossy gather points ``glossy`` are left to step 5b where ``res`` is active."""
+    clusters; the glossy gather points ``glossy`` are left to step 5b where ``res`` is active,
+    except for their compact clusters where step 5b would take the same representative
+    (:func:`~lightslice_mi.lightslice.resampling.shares_compact`, ``spread`` its
+    :func:`~lightslice_mi.lightslice.resampling.cluster_spreads`)."""
     gp = A.gp
     c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
     slice_id = slices.slice_id
@@ -248,6 +265,7 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
     cones = lobes.cones if lobes is not None else None
     in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
     own = res.active and len(glossy) > 0
+    fused = own and shares_compact(res, spread)
     if own:
         resampled = dr.zeros(mi.Bool, gp.m)
         dr.scatter(resampled, True, mi.UInt32(glossy.astype(np.uint32)))
@@ -256,7 +274,13 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
         sl = dr.gather(mi.UInt32, slice_id, i)
         ok = sl != INVALID_SLICE
         if own:
-            ok &= ~dr.gather(mi.Bool, resampled, i, ok)
+            r = dr.gather(mi.Bool, resampled, i, ok)
+            if fused:
+                x = dr.gather(mi.Point3f, gp.si.p, i, ok & r)
+                cid = sl * dr.opaque(mi.UInt32, c_max) + kk
+                ok &= ~r | (candidates_for(spread, x, i, cid, res.M, res.compact, ok & r) == 1)
+            else:
+                ok &= ~r
         t = i % dr.opaque(mi.UInt32, s)
         slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
         w = dr.gather(mi.Float, rep_w, slot, ok)
@@ -272,7 +296,7 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
 
     sl_np = np.asarray(slice_id)
     keep = sl_np != INVALID_SLICE
-    if own:
+    if own and not fused:
         keep[glossy] = False
     return pairs, coherent_order(s, sl_np, keep)
 
@@ -292,7 +316,11 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     rep_col, rep_w = clusters.rep_col, clusters.rep_weight
     cones = lobes.cones if lobes is not None else None
     in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
-    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes, near)
+    spread = None
+    if res.active and c_max > 0:
+        with timed(times, "glossy_resampling"):
+            spread = cluster_spreads(A, glossy, rep_col, rep_w, c_max, s, res)
+    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes, near, spread)
     with timed(times, "reconstruction"):
         estimate = A.accumulate_rows(c_max, pairs, order, stage="reconstruction") if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
@@ -301,7 +329,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
         with timed(times, "lobes", A.progress):
             lobe_pairs = grouped_cone_sums(A, cones, lobes.group_id, lobes.group_slice, lobes.c_start,
                                            lobes.cand, estimate, budget=lobes.budget, seed=seed,
-                                           ring=lobes.ring, samples=lobes.samples)
+                                           ring=lobes.ring, samples=lobes.samples, thin=lobes.thin)
     if in_vc is not None:
         with timed(times, "vpl_lobes", A.progress):
             lobe_pairs += grouped_vpl_cone_sums(A, lobes.vpl_cones, lobes.v_group_id, lobes.v_group_slice,
@@ -325,7 +353,7 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
         # a candidate in the near field gets no weight (it would win the choice and be dropped)
         with timed(times, "glossy_resampling"):
             resample(A, glossy, slice_id, rep_col, rep_w, c_max, s, res, seed, estimate, INVALID_SLICE,
-                     exclude=in_vc, near=near)
+                     exclude=in_vc, near=near, spread=spread)
     return estimate, lobe_pairs
 
 
@@ -349,6 +377,7 @@ class Settings:
     vpl_lobe_samples: int = VPL_LOBE_SAMPLES
     glossy_defensive: float = DEFENSIVE
     near_field: float = NEAR_FIELD
+    lobe_thin: int = LOBE_THIN
 
     def resampling(self, glossy: np.ndarray) -> Resampling:
         """K choices of M candidates per cluster where the frame has glossy gather points (5b)."""
@@ -396,7 +425,7 @@ def global_stages(A: TransportMatrix, settings: Settings, seed: int, times: dict
     with timed(times, "lobe_setup", A.progress):
         if settings.lobes:
             reduced, lobes = split_lobes(A, slices, reduced, settings.lobe_candidates, settings.lobe_ring,
-                                         settings.lobe_samples, settings.vpl_lobe_samples)
+                                         settings.lobe_samples, settings.vpl_lobe_samples, settings.lobe_thin)
     near = near_field(A, settings.near_field)
     if near is not None:
         with timed(times, "lobe_setup", A.progress):
@@ -489,7 +518,7 @@ def task_stages(A: TransportMatrix, task: SliceTask, settings: Settings, seed: i
     with timed(times, "lobe_setup"):
         if settings.lobes:
             lobes = lobe_lists(A, slices, settings.lobe_candidates, settings.lobe_ring, settings.lobe_samples,
-                               settings.vpl_lobe_samples)
+                               settings.vpl_lobe_samples, settings.lobe_thin)
     glossy = glossy_without_cone(gp, lobes.cones if lobes is not None else None)
     res = settings.resampling(glossy)  # decided on the whole frame's gather points, as stage 3 does
     glossy = glossy[local[glossy] != INVALID_SLICE]

@@ -47,6 +47,11 @@ never used as candidates (:func:`cluster_spread`), and theta_x from a probe of t
 about the mirror direction (:func:`lobe_widths`). The choice of M depends only on the scouts and the
 probe, which are independent of the candidates, and both M = 1 and M > 1 are unbiased given it: so
 the estimate stays unbiased whatever the rule decides.
+
+With one selection (K = 1) a compact cluster's one candidate is the shared representative, so its
+estimate is the shared one, A(x, j) / p(j | C_k): those pairs are left to stage 5's reconstruction
+(:func:`~lightslice_mi.lightslice.pipeline.reconstruction_pairs`), which gathers x's side of A once
+for all its clusters, and this stage evaluates only the clusters that take M candidates.
 """
 
 from __future__ import annotations
@@ -135,12 +140,32 @@ class ClusterSpread:
     positional VPLs (``center`` their mean position, ``radius`` their RMS distance to it), 2 where
     they are all directional (``center`` their mean direction, ``radius`` their RMS angle to it),
     0 otherwise (mixed, or no scout: the cluster always takes M); and per gather point its lobe
-    width theta_x (:func:`lobe_widths`)."""
+    width theta_x (:func:`lobe_widths`) and its mirror direction r_x in world space
+    (:func:`lobe_widths`), zero outside the glossy gather points."""
 
     mode: mi.UInt32
     center: mi.Vector3f
     radius: mi.Float
     width: mi.Float
+    axis: mi.Vector3f
+
+
+def cluster_spreads(A: TransportMatrix, gids: np.ndarray, rep_col: mi.UInt32, rep_w: mi.Float,
+                    c_max: int, spp: int, res: Resampling) -> ClusterSpread | None:
+    """The :class:`ClusterSpread` of the glossy gather points ``gids``, or None where ``res`` has
+    no scouts (every cluster takes M)."""
+    if not res.scouts or len(gids) == 0:
+        return None
+    S, first = res.slots(spp), res.first_candidate(spp) + spp * res.draws
+    mode, center, radius = cluster_spread(A, rep_col, rep_w, c_max, S, first)
+    width, axis = lobe_widths(A.gp, gids, axes=True)
+    return ClusterSpread(mode, center, radius, width, axis)
+
+
+def shares_compact(res: Resampling, spread: ClusterSpread | None) -> bool:
+    """Whether the compact clusters' pairs go to stage 5's shared reconstruction (module
+    docstring): with one selection, where a rule decides which clusters are compact."""
+    return spread is not None and res.K == 1
 
 
 def cluster_spread(A: TransportMatrix, rep_col: mi.UInt32, rep_w: mi.Float, c_max: int, S: int,
@@ -177,44 +202,45 @@ def vpl_power(A: TransportMatrix) -> mi.Float:
     return power
 
 
-def lobe_widths(gp: GatherPoints, gids: np.ndarray) -> mi.Float:
+def lobe_widths(gp: GatherPoints, gids: np.ndarray, axes: bool = False):
     """theta_x per gather point (0 outside ``gids``): the first of ``WIDTH_ANGLES`` at which the BSDF
     on a ring about the mirror direction has fallen to half way between its peak there and its smooth
-    level, ``SMOOTH_WIDTH`` where it never does or has no peak above twice that level."""
-    out = dr.zeros(mi.Float, gp.m)
-    if len(gids) == 0:
-        return out
-    idx = mi.UInt32(gids.astype(np.uint32))
-    si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
-    bsdf = dr.gather(mi.BSDFPtr, gp.bsdf, idx)
-    ring_peak, peak, smooth = probe_lobe(si, bsdf, True, mi.BSDFContext())
-    half = smooth + 0.5 * (peak - smooth)
-    width = mi.Float(SMOOTH_WIDTH)
-    found = ~(peak > 2.0 * smooth)
-    for a in WIDTH_ANGLES:
-        fall = ~found & (ring_peak(a) <= half)
-        width = dr.select(fall, a, width)
-        found |= fall
-    dr.scatter(out, width, idx)
-    dr.eval(out)
-    return out
+    level, ``SMOOTH_WIDTH`` where it never does or has no peak above twice that level. With ``axes``
+    also r_x in world space (zero outside ``gids``)."""
+    out, axis = dr.zeros(mi.Float, gp.m), dr.zeros(mi.Vector3f, gp.m)
+    if len(gids):
+        idx = mi.UInt32(gids.astype(np.uint32))
+        si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
+        bsdf = dr.gather(mi.BSDFPtr, gp.bsdf, idx)
+        ring_peak, peak, smooth = probe_lobe(si, bsdf, True, mi.BSDFContext())
+        half = smooth + 0.5 * (peak - smooth)
+        width = mi.Float(SMOOTH_WIDTH)
+        found = ~(peak > 2.0 * smooth)
+        for a in WIDTH_ANGLES:
+            fall = ~found & (ring_peak(a) <= half)
+            width = dr.select(fall, a, width)
+            found |= fall
+        dr.scatter(out, width, idx)
+        if axes:
+            dr.scatter(axis, si.to_world(mirror(si)), idx)
+    dr.eval(out, axis)
+    return (out, axis) if axes else out
 
 
-def candidates_for(row: Row, spread: ClusterSpread, cid: mi.UInt32, M: int, compact: float,
-                   active: mi.Bool) -> mi.UInt32:
-    """M for the gather points of ``row`` in clusters ``cid``: 1 where the cluster is more compact
+def candidates_for(spread: ClusterSpread, x: mi.Point3f, i: mi.UInt32, cid: mi.UInt32, M: int,
+                   compact: float, active: mi.Bool) -> mi.UInt32:
+    """M for gather points ``i`` at ``x`` in clusters ``cid``: 1 where the cluster is more compact
     than ``compact`` seen from x (module docstring), else M."""
     mode = dr.gather(mi.UInt32, spread.mode, cid, active)
     center = dr.gather(mi.Vector3f, spread.center, cid, active)
     radius = dr.gather(mi.Float, spread.radius, cid, active)
-    width = dr.gather(mi.Float, spread.width, row.i, active)
-    x = mi.Vector3f(row.it.p)
-    dv = center - x
+    width = dr.gather(mi.Float, spread.width, i, active)
+    axis = dr.gather(mi.Vector3f, spread.axis, i, active)
+    dv = center - mi.Vector3f(x)
     dist = dr.norm(dv)
     positional = mode == 1
     direction = dr.select(positional, dv * dr.rcp(dr.maximum(dist, 1e-30)), center)
     rho = dr.select(positional, dr.atan2(radius, dist), radius)
-    axis = row.si.to_world(mirror(row.si))
     theta = dr.safe_acos(dr.dot(direction, axis))
     small = active & (mode != 0) & (rho < dr.opaque(mi.Float, compact) * dr.maximum(width, theta))
     return dr.select(small, mi.UInt32(1), mi.UInt32(M))
@@ -230,10 +256,11 @@ def candidate_slot(base: mi.UInt32, spp: int, M: int, q: mi.UInt32, c) -> mi.UIn
 def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: mi.UInt32,
            rep_col: mi.UInt32, rep_w: mi.Float, key: mi.UInt64, salt: int,
            active: mi.Bool, m_lane: mi.UInt32 | None = None,
-           skip=None) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
+           near=None) -> tuple[mi.UInt32, mi.Spectrum, ShadowRay]:
     """One resampled choice of the gather points of ``row`` among M candidates (module docstring),
-    or among the first ``m_lane`` <= M of them per lane. A candidate j with ``skip(j, active)`` gets
-    no weight: the estimate is then of the cluster's sum without those pairs.
+    or among the first ``m_lane`` <= M of them per lane. A candidate in the gather point's near field
+    (``near``: :class:`~lightslice_mi.lightslice.near_field.NearField`) gets no weight: the estimate
+    is then of the cluster's sum without those pairs.
 
     Returns (y, value, ray): the cluster's estimate is ``value`` where ``ray`` is unoccluded; the
     gather point's side of A is gathered once, and the chosen element is not evaluated again.
@@ -245,10 +272,10 @@ def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: 
         j = dr.gather(mi.UInt32, rep_col, slot, active)
         inv_p = dr.gather(mi.Float, rep_w, slot, active)
         ok = active & (inv_p > 0)
-        if skip is not None:
-            ok &= ~skip(j, ok)
         value, ray = A.element_at(row, j, ok, visibility=False)
         f = luminance(value)
+        if near is not None:  # on the element's own gathers of the VPL
+            f = dr.select(near.holds_at(row.it.p, ray.p, ray.is_dir), 0.0, f)
         w = f * inv_p
         wsum = wsum + w
         u = uniform32(key | mi.UInt64(c), salt)
@@ -276,11 +303,13 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
                   exclude=None, spread: ClusterSpread | None = None, near=None) -> EvalFn:
     """The (gather point, lane) -> (estimate, mask) map of :func:`resample`: lane = k K + q for
     cluster k and selection q; the estimate includes the 1 / K of the average. With ``spread``,
-    compact clusters take one candidate (:func:`candidates_for`); with ``near``
+    compact clusters take one candidate (:func:`candidates_for`), or none where their pairs are
+    the shared reconstruction's (:func:`shares_compact`); with ``near``
     (:class:`~lightslice_mi.lightslice.near_field.NearField`) the candidates in a gather point's near
     field get no weight."""
     K, M, S, first = res.K, res.M, res.slots(spp), res.first_candidate(spp)
     salt = stream_key(seed, Stream.GLOSSY_RESAMPLING)
+    shared_elsewhere = shares_compact(res, spread)
 
     def evaluate(i: mi.UInt32, lane: mi.UInt32):
         kk = lane // dr.opaque(mi.UInt32, K)
@@ -291,18 +320,19 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
         slot0 = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
         # key: gather point (< 2^32) | cluster lane (< 2^24) | candidate (< 2^8)
         key = (mi.UInt64(i) << 32) | (mi.UInt64(lane) << 8)
-        row = A.row(i, ok)
         m_lane = None
         if spread is not None:
-            m_lane = candidates_for(row, spread, sl * dr.opaque(mi.UInt32, c_max) + kk, M, res.compact,
-                                    row.active)
+            x = dr.gather(mi.Point3f, A.gp.si.p, i, ok)
+            m_lane = candidates_for(spread, x, i, sl * dr.opaque(mi.UInt32, c_max) + kk, M, res.compact, ok)
+            if shared_elsewhere:
+                ok &= m_lane > 1
+        row = A.row(i, ok)
         if first:
             # a compact cluster's one candidate is the shared representative (drawn by p, which
             # follows what the slice's rows see), the others' come from the defensive mixture
             shared = mi.Bool(False) if m_lane is None else m_lane == 1
             slot0 += dr.select(shared, 0, dr.opaque(mi.UInt32, first))
-        skip = None if near is None else (lambda j, act: near.holds(A, i, j, act))
-        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, m_lane, skip)
+        y, value, ray = select(A, row, slot0, spp, M, q, rep_col, rep_w, key, salt, row.active, m_lane, near)
         if exclude is not None:
             # a pair summed elsewhere (a VPL's lobe cone): the estimate is of A without it, still
             # unbiased (the candidates' weights only need to cover it)
@@ -315,20 +345,20 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
 
 def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col: mi.UInt32,
              rep_w: mi.Float, c_max: int, spp: int, res: Resampling, seed: int, out: mi.Spectrum,
-             invalid_slice: int, stage: str = "glossy_resampling", exclude=None, near=None) -> int:
+             invalid_slice: int, stage: str = "glossy_resampling", exclude=None, near=None,
+             spread: ClusterSpread | None = None) -> int:
     """Add every cluster's resampled estimate (K selections of M candidates) to the gather points
     ``gids``; returns the shadow rays traced. Rows are ordered by (slice, sample), as in stage 5:
-    neighbouring lanes share their candidates."""
+    neighbouring lanes share their candidates. ``spread`` is :func:`cluster_spreads`' (computed
+    here if None); where :func:`shares_compact`, the
+    compact clusters' pairs are left out, being stage 5's."""
     if len(gids) == 0 or c_max == 0:
         return 0
     sl_np = np.asarray(slice_id)
     order = coherent_order(spp, sl_np[gids], None)
     order = dr.gather(mi.UInt32, mi.UInt32(gids.astype(np.uint32)), order)
-    spread = None
-    if res.scouts:
-        S, first = res.slots(spp), res.first_candidate(spp) + spp * res.draws
-        mode, center, radius = cluster_spread(A, rep_col, rep_w, c_max, S, first)
-        spread = ClusterSpread(mode, center, radius, lobe_widths(A.gp, gids))
+    if spread is None:
+        spread = cluster_spreads(A, gids, rep_col, rep_w, c_max, spp, res)
     evaluate = resample_eval(A, slice_id, rep_col, rep_w, c_max, spp, res, seed, invalid_slice, exclude,
                              spread, near)
     before = A.stats.by_stage.get(stage, (0, 0.0))[0]
