@@ -166,7 +166,7 @@ def test_thinned_sampled_cone_sums_are_unbiased():
     has = gid < len(gsl)
     bounds = _cone_bounds(A, cones, has, gid[has], len(gsl))
     full = group_candidates(A, bounds, gsl, start, cand)[1]
-    thinned = group_candidates(A, bounds, gsl, start, cand, Thinning(4, 123, 0))[1]
+    thinned = group_candidates(A, bounds, gsl, start, cand, Thinning(4, 123, np.arange(len(gsl))))[1]
     flagged = (thinned & THIN_BIT) != 0
     assert 0 < flagged.sum() and len(thinned) < len(full)
     assert np.isin(thinned[~flagged], full).all() and np.isin(thinned[flagged] & (THIN_BIT - 1), full).all()

@@ -307,11 +307,13 @@ def super_groups(group_slice: np.ndarray, size: int = SUPER_GROUP) -> np.ndarray
 @dataclass(frozen=True)
 class Thinning:
     """The sampled cone sums' thinning of a batch of groups (:func:`group_candidates`): keep 1 in
-    ``q`` candidates outside the inner cones, by a coin keyed (first + group, VPL) with ``salt``."""
+    ``q`` candidates outside the inner cones, by a coin keyed (the group's ``lead``, VPL) with
+    ``salt``. ``lead``: per group of the batch, its first gather point, so that a group draws the
+    same coins however the frame's slices are split into tasks."""
 
     q: int
     salt: int
-    first: int
+    lead: np.ndarray
 
 
 def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray, start: np.ndarray,
@@ -341,6 +343,7 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
 
     outer = limits(beta + theta + 1e-3)
     inner = limits(beta + RING_INNER * theta + 1e-3) if thin is not None else None
+    lead_d = mi.UInt32(thin.lead.astype(np.uint32)) if thin is not None else None
     vp = A.vpls
 
     def view(g: mi.UInt32, j: mi.UInt32):
@@ -367,7 +370,7 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
         hit = within(g, outer, *v)
         if thin is None:
             return hit
-        key = (mi.UInt64(g + dr.opaque(mi.UInt32, thin.first)) << 32) | mi.UInt64(j)
+        key = (mi.UInt64(dr.gather(mi.UInt32, lead_d, g)) << 32) | mi.UInt64(j)
         coin = uniform32(key, thin.salt) * dr.opaque(mi.Float, thin.q) < 1.0
         return hit & (coin | within(g, inner, *v))
 
@@ -592,12 +595,14 @@ def grouped_cone_sums(A: TransportMatrix, cones: LobeCones, group_id: np.ndarray
     if samples > 0:
         from lightslice_mi.lightslice import cone_sampling  # it builds on this module
         proxy_for = cone_sampling.gp_proxy(A, cones, cone_sampling.vpl_luminance(A))
+    lead = np.full(count, len(group_id), np.int64)
+    np.minimum.at(lead, group_id[has], np.nonzero(has)[0])
     pairs = 0
     for b0, b1, gids, local in group_batches(group_id, group_slice, start):
         s0, s1 = int(sup[b0]), int(sup[b1 - 1]) + 1
         s_start, s_cand = group_candidates(A, tuple(v[s0:s1] for v in sup_bounds), sup_slice[s0:s1], start,
                                            cand)
-        thinning = (Thinning(thin, stream_key(seed, Stream.LOBE_THIN), b0)
+        thinning = (Thinning(thin, stream_key(seed, Stream.LOBE_THIN), lead[b0:b1])
                     if samples > 0 and thin > 1 else None)
         g_start, g_cand = group_candidates(A, tuple(v[b0:b1] for v in bounds), sup[b0:b1] - s0, s_start,
                                            s_cand, thinning)
