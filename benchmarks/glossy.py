@@ -7,7 +7,10 @@ K shared representatives and the paper's single shared one, split into glossy an
 Per scene and setting: time per stage, the glossy stages' share, shadow rays and seconds per glossy
 gather point, the error against the exact sums on a pixel subset (all its pixels, the glossy ones and
 the diffuse ones), and on 16x16 crops of the most glossy regions the ratio of the crop's mean to a
-``vpl`` render of the same crop at ``--crop-spp``. Results: ``benchmarks/results/glossy.md`` / ``.json``.
+``vpl`` render of the same crop at ``--crop-spp``; the process's peak RSS after the render (the first
+setting's is its own render's; later ones include the pixel-subset reference), the raw ``ray_test``
+rate on the scene (:func:`benchmarks.scale.raw_rate`), the shadow rays' share of the time at that rate,
+and the rates of the glossy stages' rays. Results: ``benchmarks/results/glossy.md`` / ``.json``.
 
 With ``--tail N`` it measures instead, per setting, how LightSlice's estimate of single rows of A is
 spread on N random resampling (glossy) gather points: the ratio of the row estimate to the exact row
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 
 import drjit as dr
@@ -30,6 +34,7 @@ import numpy as np
 
 import lightslice_mi  # noqa: F401  (libLLVM and variant)
 from benchmarks.common import RESULTS, md_table, shared_scenes, write_results
+from benchmarks.scale import raw_rate
 from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import splat
@@ -118,6 +123,7 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
     sources = source_hash()  # a record is reused only from the same sources
     small = mi.load_file(str(shared_scenes() / rel), resx=max(w // 8, 16), resy=max(h // 8, 9),
                          spp=args.spp, max_depth=8)
+    rate = None
     for name, props in settings.items():
         key = f"{rel}|{w}x{h}|{args.spp}|{args.vpls}|{args.pixels}|{name}|{sources}"
         if key in cache:
@@ -129,6 +135,8 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
         t0 = time.perf_counter()
         img = np.array(integ.render(scene, seed=0))[..., :3]
         total = time.perf_counter() - t0
+        # the process's peak so far: the first setting's is its render's (and the set-up's)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         st, gp = integ.last_stats, integ.last_gather
         tm = st["times"]
         if ref is None:
@@ -158,6 +166,13 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
             "image_crops": {f"{c.x},{c.y}": float(c.of(img).mean()) for c in glossy_crops(mask, args.crops)},
         }
         row["glossy_over_diffuse"] = row["error_glossy"] / max(row["error_diffuse"], 1e-12)
+        if rate is None:
+            rate = raw_rate(rel, args.vpls)
+        row.update(peak_rss_gib=peak, raw_rate=rate, raw_share=st["shadow_rays"] / rate / total,
+                   stage_rates={k: v / tm[k] for k, v in row["stage_rays"].items() if tm.get(k, 0) > 0})
+        row["raw_rate_m"] = rate / 1e6
+        row["resampling_rate_m"] = row["stage_rates"].get("glossy_resampling", 0.0) / 1e6
+        row["lobes_rate_m"] = row["stage_rates"].get("lobes", 0.0) / 1e6
         print(f"{rel} {name}: {total:.0f} s, error {100 * row['error']:.2f} % (glossy "
               f"{100 * row['error_glossy']:.2f}, diffuse {100 * row['error_diffuse']:.2f}), glossy stages "
               f"{100 * row['glossy_share']:.0f} %", flush=True)
@@ -333,7 +348,10 @@ def main(argv: list[str] | None = None) -> None:
                           ("error %", "error %"), ("glossy %", "glossy px %"), ("diffuse %", "diffuse px %"),
                           ("glossy_over_diffuse", "glossy / diffuse"),
                           ("rays_per_resampled_gp", "rays / resampled gp"),
-                          ("us_per_resampled_gp", "us / resampled gp"), ("worst crop %", "worst crop off %")])
+                          ("us_per_resampled_gp", "us / resampled gp"), ("worst crop %", "worst crop off %"),
+                          ("peak_rss_gib", "peak RSS (GiB)"), ("raw_rate_m", "raw M rays/s"),
+                          ("raw_share", "raw share"), ("resampling_rate_m", "resampling M rays/s"),
+                          ("lobes_rate_m", "cones M rays/s")])
     write_results(args.name, {"rows": rows, "args": vars(args)}, md)
     print(md)
 

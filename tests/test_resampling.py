@@ -216,3 +216,27 @@ def test_lobe_widths_follow_the_roughness():
         assert len(ids) > 100
         widths.append(float(np.median(np.asarray(lobe_widths(gp, ids))[ids])))
     assert widths[0] < widths[1] < widths[2], widths
+
+
+def test_kept_lanes_sum_like_the_masked_lanes():
+    # accumulate_kept evaluates only the kept lanes: the same row sums and pair count as accumulate
+    # over every lane with the dropped ones masked, and the same bits on a second run
+    A = _glossy_matrix(48, 27)
+    n, cols = A.n, 37
+    order = mi.UInt32(np.random.default_rng(0).permutation(A.m).astype(np.uint32))
+
+    def keep(i, k):
+        return ((i * 5 + k * 3) % 7) < 2
+
+    def evaluate(i, k):
+        act = keep(i, k)
+        return A.element(i, (i * 31 + k * 7) % n, act), act
+
+    masked = A.accumulate(cols, None, order=order, evaluate=evaluate, stage="masked")
+    kept = [A.accumulate_kept(cols, order, evaluate, keep, "kept", dr.zeros(mi.Spectrum, A.m))
+            for _ in range(2)]
+    expect = np.asarray(masked, np.float64)
+    assert np.abs(expect).max() > 0
+    np.testing.assert_allclose(np.asarray(kept[0], np.float64), expect, rtol=1e-5, atol=1e-6 * expect.max())
+    np.testing.assert_array_equal(np.asarray(kept[0]), np.asarray(kept[1]))
+    assert A.stats.by_stage["kept"][0] == 2 * A.stats.by_stage["masked"][0] > 0

@@ -489,6 +489,42 @@ class TransportMatrix:
         self.stats.add(stage, requested, time.perf_counter() - t0)
         return out
 
+    def accumulate_kept(self, cols_per_row: int, order: mi.UInt32, evaluate: EvalFn,
+                        keep: Callable[[mi.UInt32, mi.UInt32], mi.Bool], stage: str,
+                        out: mi.Spectrum) -> mi.Spectrum:
+        """:meth:`accumulate`'s ``evaluate`` form over only the (row, slot) lanes where ``keep(i, k)``.
+
+        A first kernel per tile evaluates ``keep`` and compacts the kept lanes, in the tile's
+        slot-major order; ``evaluate`` then runs on them alone. Where most lanes are dropped and the
+        rest cost many operations each, the SIMD packets of the second kernel hold only lanes with
+        work. Each row's kept values are summed in lane order (``np.bincount``), so the result does
+        not depend on thread timing.
+        """
+        count = dr.width(order)
+        if count == 0 or cols_per_row == 0:
+            return out
+        requested, done, total = 0, 0, count * cols_per_row
+        t0 = time.perf_counter()
+        for tile in self._lane_tiles(count, cols_per_row, order, True):
+            cur = dr.width(tile.rows)
+            sel = dr.compress(keep(tile.i, tile.k))
+            if dr.width(sel):
+                value, act = evaluate(dr.gather(mi.UInt32, tile.i, sel), dr.gather(mi.UInt32, tile.k, sel))
+                local = dr.gather(mi.UInt32, tile.pos, sel) - dr.opaque(mi.UInt32, tile.end - cur)
+                dr.eval(value, act, local)
+                loc = np.asarray(local)
+                sums = [np.bincount(loc, np.asarray(value[c]), cur).astype(np.float32) for c in range(3)]
+                target = dr.gather(mi.UInt32, order, tile.rows)
+                dr.scatter_reduce(dr.ReduceOp.Add, out, mi.Spectrum(*sums), target)
+                dr.eval(out)
+                requested += int(np.count_nonzero(np.asarray(act)))
+            done += cur * tile.cols
+            if self.progress is not None:
+                self.progress(stage, done / total)
+        dr.sync_thread()
+        self.stats.add(stage, requested, time.perf_counter() - t0)
+        return out
+
     def accumulate_rows(self, cols_per_row: int, pairs: PairFn, order: mi.UInt32 | None = None,
                         stage: str = "elements", out: mi.Spectrum | None = None) -> mi.Spectrum:
         """:meth:`accumulate` with the slots in a loop inside the kernel: one lane per row of ``order``

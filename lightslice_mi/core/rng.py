@@ -48,10 +48,11 @@ PARTICLE_BATCHES = 16
 
 
 def pcg32(seed: int, size: int, stream: int) -> mi.PCG32:
-    """Independent PCG32 lanes: a different sequence per (seed, stream)."""
+    """Independent PCG32 lanes: a different sequence per (seed, stream); the state is opaque, so no
+    seed compiles new kernels."""
     state = (seed * 0x9E3779B97F4A7C15 + stream * 0xD1B54A32D192ED03) & 0xFFFFFFFFFFFFFFFF
     seq = dr.arange(mi.UInt64, size) + mi.UInt64(stream << 40)
-    return mi.PCG32(size, initstate=mi.UInt64(state), initseq=seq)
+    return mi.PCG32(size, initstate=dr.opaque(mi.UInt64, state), initseq=seq)
 
 
 def pair_uniform(i: mi.UInt32, j: mi.UInt32, seed: int, stream: int) -> mi.Float:

@@ -78,7 +78,7 @@ def stream_key(seed: int, stream: Stream) -> int:
 
 def uniform64(key: mi.UInt64, seed: int) -> mi.Float64:
     """Uniform [0, 1) double from a 64-bit key and a seed (the representatives' stream)."""
-    h = splitmix64(mi.UInt64(key) ^ mi.UInt64(stream_key(seed, Stream.COUNT_SKETCH)))
+    h = splitmix64(mi.UInt64(key) ^ dr.opaque(mi.UInt64, stream_key(seed, Stream.COUNT_SKETCH)))
     return mi.Float64(h >> 11) * (1.0 / 9007199254740992.0)
 
 

@@ -365,31 +365,28 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
         inside = dr.dot(d, ax) >= (cl * c_sp - sl * dr.sqrt(s_sp)) * dr.sqrt(dist2)
         return inside | wide | close
 
-    def may_hit(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
+    def may_hit(g: mi.UInt32, j: mi.UInt32) -> mi.Bool | tuple[mi.Bool, mi.Bool]:
         v = view(g, j)
         hit = within(g, outer, *v)
         if thin is None:
             return hit
+        core = within(g, inner, *v)
         key = (mi.UInt64(dr.gather(mi.UInt32, lead_d, g)) << 32) | mi.UInt64(j)
         coin = uniform32(key, thin.salt) * dr.opaque(mi.Float, thin.q) < 1.0
-        return hit & (coin | within(g, inner, *v))
+        return hit & (coin | core), ~core
 
-    def thinned(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
-        return ~within(g, inner, *view(g, j))
-
-    return filter_lists(A, group_slice, start, cand, may_hit, thinned if thin is not None else None)
+    return filter_lists(A, group_slice, start, cand, may_hit)
 
 
 def filter_lists(A: TransportMatrix, group_slice: np.ndarray, start: np.ndarray, cand: np.ndarray,
-                 keep, flag=None) -> tuple[np.ndarray, np.ndarray]:
+                 keep) -> tuple[np.ndarray, np.ndarray]:
     """Per group g, the candidates j of its slice ``group_slice[g]`` (the CSR ``start``, ``cand``)
-    with ``keep(g, j)``, as a CSR over the groups in the candidates' order; with ``flag(g, j)``
-    true a kept candidate is stored as j | ``THIN_BIT``."""
+    with ``keep(g, j)``, as a CSR over the groups in the candidates' order; where ``keep`` returns
+    (kept, flagged), a kept and flagged candidate is stored as j | ``THIN_BIT``."""
     count = len(group_slice)
     g_start = np.zeros(count + 1, np.int64)
     hits_g, hits_j = [], []
-    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep,
-                              flag=flag):
+    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep):
         hits_g.append(np.asarray(g, np.int64))
         hits_j.append(np.asarray(j, np.uint32))
     if not hits_g:
@@ -490,15 +487,15 @@ def cone_candidates(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray,
 
 
 def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gslice: np.ndarray,
-               start: np.ndarray, cand: np.ndarray, pred=None, strata: tuple | None = None,
-               flag=None) -> Iterator[tuple[mi.UInt32, ...]]:
+               start: np.ndarray, cand: np.ndarray, pred=None,
+               strata: tuple | None = None) -> Iterator[tuple[mi.UInt32, ...]]:
     """The (gather point, VPL) pairs with VPL j in K_i, for the gather points ``gids`` (slice ``gslice``).
 
     Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
     candidates of its slice in lanes of at most ``CHUNK``; hits are compressed. With ``strata``
     (``(stride, first)`` per gather point, :func:`cone_strata`) gather point g is tested only against
-    its candidates first[g], first[g] + stride[g], ... With ``flag(i, j)``, a yielded j where it
-    holds carries ``THIN_BIT``.
+    its candidates first[g], first[g] + stride[g], ... Where ``pred(i, j)`` returns (hit, flag)
+    instead of hit, a yielded j whose flag holds carries ``THIN_BIT``.
     """
     if len(gids) == 0 or len(cand) == 0:
         return
@@ -530,8 +527,9 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
             j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
             i = dr.gather(mi.UInt32, gid_d, g)
             hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
-            if flag is not None:
-                j = dr.select(flag(i, j), j | THIN_BIT, j)
+            if isinstance(hit, tuple):
+                hit, flagged = hit
+                j = dr.select(flagged, j | THIN_BIT, j)
             dr.schedule(hit, g, i, j)
             idx = dr.compress(hit)
             if dr.width(idx) == 0:

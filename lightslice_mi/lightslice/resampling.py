@@ -298,6 +298,27 @@ def select(A: TransportMatrix, row: Row, slot0: mi.UInt32, spp: int, M: int, q: 
     return y, value, ShadowRay(p_y, w_y, dir_y, act_y)
 
 
+def lane_candidates(A: TransportMatrix, slice_id: mi.UInt32, c_max: int, res: Resampling,
+                    invalid_slice: int, spread: ClusterSpread | None):
+    """The map (gather point i, lane) -> (cluster k, selection q, slice, mask, M of the lane or None)
+    of :func:`resample_eval`: lane = k K + q; M is :func:`candidates_for`'s where ``spread``."""
+    K = res.K
+
+    def lanes(i: mi.UInt32, lane: mi.UInt32):
+        kk = lane // dr.opaque(mi.UInt32, K)
+        q = lane - kk * dr.opaque(mi.UInt32, K)
+        sl = dr.gather(mi.UInt32, slice_id, i)
+        ok = sl != invalid_slice
+        m_lane = None
+        if spread is not None:
+            x = dr.gather(mi.Point3f, A.gp.si.p, i, ok)
+            cid = sl * dr.opaque(mi.UInt32, c_max) + kk
+            m_lane = candidates_for(spread, x, i, cid, res.M, res.compact, ok)
+        return kk, q, sl, ok, m_lane
+
+    return lanes
+
+
 def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, rep_w: mi.Float,
                   c_max: int, spp: int, res: Resampling, seed: int, invalid_slice: int,
                   exclude=None, spread: ClusterSpread | None = None, near=None) -> EvalFn:
@@ -310,22 +331,16 @@ def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, r
     K, M, S, first = res.K, res.M, res.slots(spp), res.first_candidate(spp)
     salt = stream_key(seed, Stream.GLOSSY_RESAMPLING)
     shared_elsewhere = shares_compact(res, spread)
+    lanes = lane_candidates(A, slice_id, c_max, res, invalid_slice, spread)
 
     def evaluate(i: mi.UInt32, lane: mi.UInt32):
-        kk = lane // dr.opaque(mi.UInt32, K)
-        q = lane - kk * dr.opaque(mi.UInt32, K)
-        sl = dr.gather(mi.UInt32, slice_id, i)
-        ok = sl != invalid_slice
+        kk, q, sl, ok, m_lane = lanes(i, lane)
         t = i % dr.opaque(mi.UInt32, spp)
         slot0 = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
         # key: gather point (< 2^32) | cluster lane (< 2^24) | candidate (< 2^8)
         key = (mi.UInt64(i) << 32) | (mi.UInt64(lane) << 8)
-        m_lane = None
-        if spread is not None:
-            x = dr.gather(mi.Point3f, A.gp.si.p, i, ok)
-            m_lane = candidates_for(spread, x, i, sl * dr.opaque(mi.UInt32, c_max) + kk, M, res.compact, ok)
-            if shared_elsewhere:
-                ok &= m_lane > 1
+        if shared_elsewhere:
+            ok &= m_lane > 1
         row = A.row(i, ok)
         if first:
             # a compact cluster's one candidate is the shared representative (drawn by p, which
@@ -351,7 +366,9 @@ def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col:
     ``gids``; returns the shadow rays traced. Rows are ordered by (slice, sample), as in stage 5:
     neighbouring lanes share their candidates. ``spread`` is :func:`cluster_spreads`' (computed
     here if None); where :func:`shares_compact`, the
-    compact clusters' pairs are left out, being stage 5's."""
+    compact clusters' pairs are left out, being stage 5's, and the lanes that remain are compacted
+    before the M-candidate kernel runs on them
+    (:meth:`~lightslice_mi.core.kernel.TransportMatrix.accumulate_kept`)."""
     if len(gids) == 0 or c_max == 0:
         return 0
     sl_np = np.asarray(slice_id)
@@ -362,5 +379,16 @@ def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col:
     evaluate = resample_eval(A, slice_id, rep_col, rep_w, c_max, spp, res, seed, invalid_slice, exclude,
                              spread, near)
     before = A.stats.by_stage.get(stage, (0, 0.0))[0]
-    A.accumulate(c_max * res.K, None, stage=stage, out=out, order=order, evaluate=evaluate)
+    if shares_compact(res, spread):
+        # most lanes are compact clusters, left to stage 5: a SIMD packet of the M-candidate loop
+        # runs as long as any of its lanes, so those lanes are dropped before it, not masked in it
+        lanes = lane_candidates(A, slice_id, c_max, res, invalid_slice, spread)
+
+        def keep(i: mi.UInt32, lane: mi.UInt32) -> mi.Bool:
+            _, _, _, ok, m_lane = lanes(i, lane)
+            return ok & (m_lane > 1)
+
+        A.accumulate_kept(c_max * res.K, order, evaluate, keep, stage, out)
+    else:
+        A.accumulate(c_max * res.K, None, stage=stage, out=out, order=order, evaluate=evaluate)
     return A.stats.by_stage[stage][0] - before
