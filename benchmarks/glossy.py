@@ -66,6 +66,7 @@ SETTINGS = {
     "shared (paper)": {"glossy_samples": 1, "glossy_candidates": 1},
     "resample M=4": {"glossy_candidates": 4},
     "resample M=16": {"glossy_candidates": 16},
+    "resample M=4, lobe thin 8": {"glossy_candidates": 4, "lobe_thin": 8},
     "resample K=2 M=8": {"glossy_samples": 2},
     "no cones, resample": {"lobes": False},
     "no cones, resample M=32": {"lobes": False, "glossy_candidates": 32},
