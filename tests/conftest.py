@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -24,6 +25,8 @@ def _shared() -> Path:
 SHARED = _shared()
 SCENES = SHARED / "scenes"
 CBOX = SCENES / "cbox" / "cbox.xml"
+#: Loaded scenes kept for reuse by :func:`load` (each holds its geometry and textures).
+SCENES_KEPT = 24
 
 
 def scene_path(rel: str) -> Path:
@@ -34,12 +37,21 @@ def scene_path(rel: str) -> Path:
 
 
 def load(rel_or_path, w: int, h: int, spp: int, max_depth: int = 8) -> mi.Scene:
-    from lightslice_mi.scene import load_scene
-
+    """The scene at this size, loaded once per session: a new load gives Dr.Jit's calls of the
+    scene's BSDFs and emitters new data offsets, so every kernel that makes them would compile again.
+    Tests must leave the scene as they found it (crop windows are restored by ``crop_window``)."""
     path = Path(rel_or_path)
     if not path.is_absolute():
         path = scene_path(str(rel_or_path))
-    return load_scene(path, resolution=(w, h), spp=spp, params={"integrator": "path", "max_depth": max_depth})
+    return _load(str(path), w, h, spp, max_depth)
+
+
+@functools.lru_cache(maxsize=SCENES_KEPT)
+def _load(path: str, w: int, h: int, spp: int, max_depth: int) -> mi.Scene:
+    from lightslice_mi.scene import load_scene
+
+    return load_scene(Path(path), resolution=(w, h), spp=spp,
+                      params={"integrator": "path", "max_depth": max_depth})
 
 
 def render(scene: mi.Scene, props: dict, seed: int = 0, spp: int = 0):

@@ -105,6 +105,9 @@ def sample_gather_points(
     that escape, are invalid (zero rows of A) but still carry the emission they saw.
     """
     ray, weight, pos = integrator.sample_rays(scene, sensor, sampler)
+    # evaluated apart: the film's size is a literal of the ray generation, which would otherwise
+    # fuse into the (large) first-bounce kernel and compile it anew for every frame size
+    dr.eval(ray, weight, pos)
     film = sensor.film()
     grid = film.crop_size() + (2 * film.rfilter().border_size() if film.sample_border() else 0)
     return _trace(scene, ray, weight, pos, sampler.next_1d, sampler.next_2d, max_depth,

@@ -219,6 +219,9 @@ class TransportMatrix:
         self.diagonal = float(dr.norm(bbox.extents())) if bbox.valid() else 1.0
         self.region = camera_region(scene, gp)
         self.d_min = clamp * self.region.diagonal
+        #: d_min^2 as an opaque value, not a kernel literal: it follows the gather points' box, and a
+        #: literal would compile every kernel that evaluates A anew for each frame size and scene
+        self.d_min2 = dr.opaque(mi.Float, self.d_min * self.d_min)
         self.chunk = int(chunk)
         self.stats = ElementStats()
         kinds = set(np.unique(np.asarray(vpls.kind)).tolist()) if vpls.count else set()
@@ -293,7 +296,7 @@ class TransportMatrix:
         d = p - it.p
         dist2 = dr.squared_norm(d)
         w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
-        geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, self.d_min * self.d_min)))
+        geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, self.d_min2)))
 
         # Emission of the VPL towards the gather point (direction -w).
         cos_l = -dr.dot(nv, w)

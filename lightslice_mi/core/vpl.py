@@ -497,7 +497,7 @@ def sample_indirect_vpls(scene: mi.Scene, table: EmitterTable, count: int, max_d
         "kind": dr.full(mi.UInt32, VPLKind.INDIRECT, n),
         "p": mi.Point3f(si.p),
         "n": mi.Vector3f(si.n),
-        "intensity": beta * weight,
+        "intensity": beta * dr.opaque(mi.Float, weight),
         "depth": depth,
         "si": si,
         "bsdf": bsdf,
@@ -516,7 +516,7 @@ def _concat(parts: list):
     out = dr.zeros(tp, sum(sizes))
     offset = 0
     for x, s in zip(parts, sizes, strict=True):
-        dr.scatter(out, x, dr.arange(mi.UInt32, s) + offset)
+        dr.scatter(out, x, dr.arange(mi.UInt32, s) + dr.opaque(mi.UInt32, offset))
         offset += s
     dr.eval(out)
     return out

@@ -62,6 +62,13 @@ def to_np(x) -> np.ndarray:
     return np.asarray(x.numpy())
 
 
+def count_into(target: mi.UInt32, index: mi.UInt32, active: mi.Bool | bool = True) -> None:
+    """target[index] += 1 for every active lane. Integer sums do not depend on the order, so the
+    reduction runs in Dr.Jit's ``Direct`` mode: its default for small targets (``Expand``) writes
+    the target's size into the kernel, and every size would compile a kernel of its own."""
+    dr.scatter_reduce(dr.ReduceOp.Add, target, mi.UInt32(1), index, active, mode=dr.ReduceMode.Direct)
+
+
 def splitmix64(x: mi.UInt64) -> mi.UInt64:
     """splitmix64 finaliser: a counter-based hash, so random numbers are keyed, not sequential."""
     x = mi.UInt64(x) + mi.UInt64(0x9E3779B97F4A7C15)

@@ -31,7 +31,16 @@ import numpy as np
 
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightslice.arrays import UNROLL_ROWS, channels, check_reduced, f32, f64, to_np, u32
+from lightslice_mi.lightslice.arrays import (
+    UNROLL_ROWS,
+    channels,
+    check_reduced,
+    count_into,
+    f32,
+    f64,
+    to_np,
+    u32,
+)
 
 
 def column_norms(R: mi.TensorXf) -> mi.Float:
@@ -160,7 +169,7 @@ def initial_clusters(R: mi.TensorXf, num_clusters: int, seed: int, proj_dim: int
     if not nonzero.any():
         out = (dr.zeros(mi.UInt32, n), 1)
         return (*out, stats) if return_stats else out
-    alpha = dr.maximum(mi.Float64(w) * float(w_np.sum()) - dot, 0.0)
+    alpha = dr.maximum(mi.Float64(w) * dr.opaque(mi.Float64, float(w_np.sum())) - dot, 0.0)
     if not float(dr.max(alpha)[0]) > 0:
         alpha = mi.Float64(w)
     cdf = dr.prefix_reduce(dr.ReduceOp.Add, mi.Float64(alpha), exclusive=False)
@@ -202,7 +211,7 @@ def initial_clusters(R: mi.TensorXf, num_clusters: int, seed: int, proj_dim: int
         lambda c, b, i: c < Cop, body)
     assign = dr.select(w > 0, bidx, Cop)  # zero-norm columns: one extra cluster
     counts = dr.zeros(mi.UInt32, C + 1)
-    dr.scatter_reduce(dr.ReduceOp.Add, counts, mi.UInt32(1), assign)
+    count_into(counts, assign)
     counts_np = to_np(counts)
     remap = np.cumsum(counts_np > 0) - 1
     assign = dr.gather(mi.UInt32, u32(remap), assign)

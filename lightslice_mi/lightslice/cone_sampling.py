@@ -107,7 +107,7 @@ def gp_proxy(A: TransportMatrix, cones: LobeCones, lum: mi.Float) -> ProxyFor:
             w, dist2 = vpl_direction(x, p, nv, is_dir)
             cos_a = dr.dot(w, axis)
             f = lobe_factor(angles, profile, smooth, cos_a)
-            geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, A.d_min * A.d_min)))
+            geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, A.d_min2)))
             cos_l = -dr.dot(nv, w)
             cos_e = dr.select(kind == VPLKind.SURFACE, cos_l,
                               dr.select(kind == VPLKind.INDIRECT, dr.abs(cos_l), 1.0))
@@ -145,7 +145,7 @@ def vpl_proxy(A: TransportMatrix, vc: LobeCones, cones: LobeCones | None, lum: m
                 hit &= ~(dr.dot(w, axis_i) >= cos_i)
             profile = [dr.gather(mi.Float, a, j) for a in vc.profile]
             f = lobe_factor(angles, profile, dr.gather(mi.Float, vc.smooth, j), -dr.dot(w, axis))
-            geom = dr.rcp(dr.maximum(dist2, A.d_min * A.d_min))
+            geom = dr.rcp(dr.maximum(dist2, A.d_min2))
             return hit, dr.gather(mi.Float, lum, j) * f * geom * dr.maximum(dr.dot(n, w), COS_FLOOR)
 
         return proxy

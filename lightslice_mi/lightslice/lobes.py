@@ -55,7 +55,7 @@ from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.rng import Stream, numpy_rng, pair_uniform
 from lightslice_mi.core.vpl import VPLKind
-from lightslice_mi.lightslice.arrays import stream_key, uniform32
+from lightslice_mi.lightslice.arrays import count_into, stream_key, uniform32
 
 #: Ring angles (radians from the mirror direction) at which a lobe's width is probed.
 LOBE_ANGLES = (0.02, 0.04, 0.06, 0.09, 0.13)
@@ -553,8 +553,7 @@ def decode_lanes(off: np.ndarray, l0: int, width: int) -> mi.UInt32:
     end = int(np.searchsorted(off, l0 + width, side="left"))
     marks = dr.zeros(mi.UInt32, width)
     if end > first + 1:
-        dr.scatter_reduce(dr.ReduceOp.Add, marks, mi.UInt32(1),
-                          mi.UInt32((off[first + 1:end] - l0).astype(np.uint32)))
+        count_into(marks, mi.UInt32((off[first + 1:end] - l0).astype(np.uint32)))
     return dr.cumsum(marks) + dr.opaque(mi.UInt32, first)
 
 

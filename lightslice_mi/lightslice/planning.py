@@ -21,7 +21,15 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightslice.arrays import channels, check_reduced, for_rows, luminance_at, to_np, u32
+from lightslice_mi.lightslice.arrays import (
+    channels,
+    check_reduced,
+    count_into,
+    for_rows,
+    luminance_at,
+    to_np,
+    u32,
+)
 from lightslice_mi.lightslice.clustering import column_norms
 
 #: Default of ``refine_clusters(min_local_share=...)``.
@@ -147,8 +155,7 @@ def splittable(w_iq: mi.Float, B: int, n: int, min_share: float) -> mi.Bool:
     i_l = dr.arange(mi.UInt32, B * n) // n
     ex = dr.reinterpret_array(mi.UInt32, w_iq) >> 23  # biased exponent: w < 2^(ex - 126)
     hist = dr.zeros(mi.UInt32, B * 256)
-    # integer atomics: order-independent; "Direct" measured fastest for this histogram
-    dr.scatter_reduce(dr.ReduceOp.Add, hist, mi.UInt32(1), i_l * 256 + ex, flag, mode=dr.ReduceMode.Direct)
+    count_into(hist, i_l * 256 + ex, flag)
     tot = to_np(dr.block_sum(mi.Float64(w_iq), n, mode="evaluated")).astype(np.float64)  # no float atomics
     upper = to_np(hist).astype(np.float64).reshape(B, 256) * np.exp2(np.arange(256) - 126.0)[None, :]
     e_cut = (np.cumsum(upper, axis=1) <= min_share * tot[:, None]).sum(1)  # exclude exponents < e_cut

@@ -31,7 +31,7 @@ import numpy as np
 
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.errors import LightsliceError
-from lightslice_mi.lightslice.arrays import check_reduced, f32, to_np, u32
+from lightslice_mi.lightslice.arrays import check_reduced, count_into, f32, to_np, u32
 from lightslice_mi.lightslice.planning import (
     DEFAULT_BATCH_BYTES,
     DEFAULT_MIN_LOCAL_SHARE,
@@ -361,7 +361,7 @@ class Batch:
             dr.eval(s_key, s_e)
             return best_cuts(self.cP, dim, nbins, s_e, s_key, ss_start, ns)
         scnt = dr.zeros(mi.UInt32, A * nbins)
-        dr.scatter_reduce(dr.ReduceOp.Add, scnt, mi.UInt32(1), skey)
+        count_into(scnt, skey)
         dr.eval(scnt, s_e)
         scnt_np = to_np(scnt).astype(np.int64).reshape(A, nbins)
         slot_start = np.concatenate([[0], np.cumsum(scnt_np.reshape(-1))[:-1]])

@@ -46,7 +46,8 @@ class DefensiveDraws:
         integers whose prefix sums are exact, as the norms' are."""
         total = float(dr.sum(mi.Float64(self.power))[0])
         scale = 2.0**61 / total if total > 0 else 0.0
-        pq = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, self.power, order)) * scale))
+        power = mi.Float64(dr.gather(mi.Float, self.power, order))
+        pq = mi.UInt64(dr.ceil(power * dr.opaque(mi.Float64, scale)))
         dr.eval(pq)
         return pq
 
@@ -183,7 +184,8 @@ def draw_representatives(batch, num_reps: int, c_max: int, out_col: mi.UInt32, o
     # column holding 1e-12 of the total norm within 1e-6 of its exact share
     a_loc = batch.local_share
     scale = (1.0 - a_loc) * (2.0**61) / gl.gnorm_sum if gl.gnorm_sum > 0 else 0.0
-    qn = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, gl.gnorm_q, batch.state_q)) * scale))
+    qn = mi.UInt64(dr.ceil(mi.Float64(dr.gather(mi.Float, gl.gnorm_q, batch.state_q))
+                          * dr.opaque(mi.Float64, scale)))
     if a_loc > 0:
         # sum_j q_j <= 2^61 + 2n: the two parts hold (1 - a) and a of 2^61
         lsum = to_np(dr.block_sum(mi.Float64(batch.w_iq), n, mode="evaluated")).astype(np.float64)

@@ -321,17 +321,19 @@ def lane_candidates(A: TransportMatrix, slice_id: mi.UInt32, c_max: int, res: Re
 
 def resample_eval(A: TransportMatrix, slice_id: mi.UInt32, rep_col: mi.UInt32, rep_w: mi.Float,
                   c_max: int, spp: int, res: Resampling, seed: int, invalid_slice: int,
-                  exclude=None, spread: ClusterSpread | None = None, near=None) -> EvalFn:
+                  exclude=None, spread: ClusterSpread | None = None, near=None,
+                  kept: bool = False) -> EvalFn:
     """The (gather point, lane) -> (estimate, mask) map of :func:`resample`: lane = k K + q for
     cluster k and selection q; the estimate includes the 1 / K of the average. With ``spread``,
     compact clusters take one candidate (:func:`candidates_for`), or none where their pairs are
-    the shared reconstruction's (:func:`shares_compact`); with ``near``
+    the shared reconstruction's (:func:`shares_compact`); ``kept`` says the lanes are already
+    those that remain (every one of M candidates, the rule not evaluated again); with ``near``
     (:class:`~lightslice_mi.lightslice.near_field.NearField`) the candidates in a gather point's near
     field get no weight."""
     K, M, S, first = res.K, res.M, res.slots(spp), res.first_candidate(spp)
     salt = stream_key(seed, Stream.GLOSSY_RESAMPLING)
-    shared_elsewhere = shares_compact(res, spread)
-    lanes = lane_candidates(A, slice_id, c_max, res, invalid_slice, spread)
+    shared_elsewhere = shares_compact(res, spread) and not kept
+    lanes = lane_candidates(A, slice_id, c_max, res, invalid_slice, None if kept else spread)
 
     def evaluate(i: mi.UInt32, lane: mi.UInt32):
         kk, q, sl, ok, m_lane = lanes(i, lane)
@@ -376,10 +378,11 @@ def resample(A: TransportMatrix, gids: np.ndarray, slice_id: mi.UInt32, rep_col:
     order = dr.gather(mi.UInt32, mi.UInt32(gids.astype(np.uint32)), order)
     if spread is None:
         spread = cluster_spreads(A, gids, rep_col, rep_w, c_max, spp, res)
+    compacted = shares_compact(res, spread)
     evaluate = resample_eval(A, slice_id, rep_col, rep_w, c_max, spp, res, seed, invalid_slice, exclude,
-                             spread, near)
+                             spread, near, kept=compacted)
     before = A.stats.by_stage.get(stage, (0, 0.0))[0]
-    if shares_compact(res, spread):
+    if compacted:
         # most lanes are compact clusters, left to stage 5: a SIMD packet of the M-candidate loop
         # runs as long as any of its lanes, so those lanes are dropped before it, not masked in it
         lanes = lane_candidates(A, slice_id, c_max, res, invalid_slice, spread)
