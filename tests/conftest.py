@@ -25,8 +25,9 @@ def _shared() -> Path:
 SHARED = _shared()
 SCENES = SHARED / "scenes"
 CBOX = SCENES / "cbox" / "cbox.xml"
-#: Loaded scenes kept for reuse by :func:`load` (each holds its geometry and textures).
-SCENES_KEPT = 24
+#: Loaded scenes kept for reuse by :func:`load`: one, since a virtual call's kernel takes in the
+#: BSDFs of every scene alive, and more scenes kept would make every such kernel larger.
+SCENES_KEPT = 1
 
 
 def scene_path(rel: str) -> Path:
@@ -37,9 +38,10 @@ def scene_path(rel: str) -> Path:
 
 
 def load(rel_or_path, w: int, h: int, spp: int, max_depth: int = 8) -> mi.Scene:
-    """The scene at this size, loaded once per session: a new load gives Dr.Jit's calls of the
-    scene's BSDFs and emitters new data offsets, so every kernel that makes them would compile again.
-    Tests must leave the scene as they found it (crop windows are restored by ``crop_window``)."""
+    """The scene at this size, reused while tests ask for it: a new load gives Dr.Jit's calls of
+    the scene's BSDFs and emitters new data offsets, so every kernel that makes them would compile
+    again. Tests must leave the scene as they found it (crop windows are restored by
+    ``crop_window``)."""
     path = Path(rel_or_path)
     if not path.is_absolute():
         path = scene_path(str(rel_or_path))
