@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import os
 from pathlib import Path
 
@@ -37,23 +36,45 @@ def scene_path(rel: str) -> Path:
     return path
 
 
-def load(rel_or_path, w: int, h: int, spp: int, max_depth: int = 8) -> mi.Scene:
-    """The scene at this size, reused while tests ask for it: a new load gives Dr.Jit's calls of
-    the scene's BSDFs and emitters new data offsets, so every kernel that makes them would compile
-    again. Tests must leave the scene as they found it (crop windows are restored by
-    ``crop_window``)."""
+def load(rel_or_path, w: int, h: int, spp: int, fresh: bool = False) -> mi.Scene:
+    """The scene file at ``w`` x ``h`` with ``spp`` samples per pixel.
+
+    The last :data:`SCENES_KEPT` files loaded are kept and resized in place for the next request
+    (``set_resolution``, the sampler's sample count): a new load gives Dr.Jit's calls of the scene's
+    BSDFs and emitters new data offsets, so every kernel that makes them would compile again, while
+    a resize recompiles only the few kernels whose sizes are literals. A scene returned here is
+    therefore valid until the next ``load`` of the same file; tests must leave it as they found it
+    otherwise (crop windows are restored by ``crop_window``). ``fresh`` loads the file again: a
+    resized camera's rays differ from a freshly loaded one's in their last bits, and so do the
+    images of a seed (the golden images are of fresh loads). The scene's own integrator is never
+    used by the tests, which pass theirs to ``render`` and ``render_mitsuba``."""
+    from lightslice_mi.scene import load_scene, set_resolution
+
     path = Path(rel_or_path)
     if not path.is_absolute():
         path = scene_path(str(rel_or_path))
-    return _load(str(path), w, h, spp, max_depth)
+    key = str(path)
+    scene = None if fresh else _KEPT.pop(key, None)
+    if scene is None:
+        _LOADS["loaded"] += 1
+        scene = load_scene(path, resolution=(w, h), spp=spp, params={"integrator": "path"})
+    else:
+        _LOADS["resized"] += 1
+        set_resolution(scene, (w, h))
+        scene.sensors()[0].sampler().set_sample_count(spp)
+    _KEPT[key] = scene
+    while len(_KEPT) > SCENES_KEPT:
+        _KEPT.pop(next(iter(_KEPT)))
+    return scene
 
 
-@functools.lru_cache(maxsize=SCENES_KEPT)
-def _load(path: str, w: int, h: int, spp: int, max_depth: int) -> mi.Scene:
-    from lightslice_mi.scene import load_scene
+#: file -> scene, the most recently used last (:func:`load`)
+_KEPT: dict[str, mi.Scene] = {}
+_LOADS = {"loaded": 0, "resized": 0}
 
-    return load_scene(Path(path), resolution=(w, h), spp=spp,
-                      params={"integrator": "path", "max_depth": max_depth})
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    terminalreporter.write_line(f"scene files loaded: {_LOADS['loaded']}, reused: {_LOADS['resized']}")
 
 
 def render(scene: mi.Scene, props: dict, seed: int = 0, spp: int = 0):

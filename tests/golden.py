@@ -63,7 +63,7 @@ def main() -> None:
     set_quiet(True)
     DATA.mkdir(parents=True, exist_ok=True)
     for name, rel in SCENES:
-        scene = load(rel, *RESOLUTION, SPP)
+        scene = load(rel, *RESOLUTION, SPP, fresh=True)
         for plugin in plugins:
             write_exr(DATA / f"{name}_{plugin}.exr", render(scene, plugin))
             print(name, plugin, flush=True)

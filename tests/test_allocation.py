@@ -49,7 +49,7 @@ def test_split_budget_keeps_the_total_and_one_vpl_per_part():
 
 @pytest.fixture(scope="module")
 def sun_room():
-    return load(WINDOW_SUNSKY, 32, 18, 2, max_depth=8)
+    return load(WINDOW_SUNSKY, 32, 18, 2)
 
 
 def test_the_split_follows_the_pilot_and_keeps_the_mean(sun_room):

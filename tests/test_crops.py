@@ -49,7 +49,11 @@ def test_a_crop_window_keeps_the_frames_vpls():
     image = crops.render_crop(scene, crop, vpl, 16, seed=3)
     assert np.array_equal(np.array(vpl.last_vpls.intensity), ref_vpls)
     assert vpl.last_stats.extra["clamp_distance"] == pytest.approx(ref_clamp, rel=1e-6)
-    assert image.mean() == pytest.approx(crop.of(full).mean(), rel=0.05)
+    # the crop and the frame sample other pixel positions: their means differ by noise alone, whose
+    # scale a second crop at another seed gives (pixel differences of two independent renders)
+    other = crops.render_crop(scene, crop, vpl, 16, seed=4)
+    sd_mean = float(np.std(image - other)) / np.sqrt(image[..., 0].size)
+    assert abs(image.mean() - crop.of(full).mean()) <= 4.0 * sd_mean
     small = load("staircase2/scene.xml", 32, 18, 2)
     vpl.render(small, seed=3)
     assert np.array_equal(np.array(vpl.last_vpls.intensity), ref_vpls)

@@ -21,7 +21,7 @@ TOLERANCE = 1e-6
 @pytest.fixture(scope="module", params=golden.SCENES, ids=[s[0] for s in golden.SCENES])
 def golden_scene(request):
     name, rel = request.param
-    return name, load(rel, *golden.RESOLUTION, golden.SPP)
+    return name, load(rel, *golden.RESOLUTION, golden.SPP, fresh=True)
 
 
 @pytest.mark.parametrize("plugin", golden.INTEGRATORS)

@@ -57,7 +57,7 @@ def test_choose_is_unbiased_and_keeps_exactly_n():
 
 @pytest.fixture(scope="module")
 def envmap_room():
-    return load(WINDOW_ENVMAP, 32, 18, 2, max_depth=8)
+    return load(WINDOW_ENVMAP, 32, 18, 2)
 
 
 def test_selection_keeps_useful_vpls_and_the_mean(envmap_room):

@@ -11,7 +11,7 @@ from lightslice_mi.io import metrics
 
 def test_all_columns_reproduce_reference(cbox_path):
     # columns >= n: every VPL is its own cluster in every slice, with weight 1 -> exact row sums.
-    scene = load(cbox_path, 24, 24, 2, max_depth=3)
+    scene = load(cbox_path, 24, 24, 2)
     common = {"num_vpls": 600, "max_depth": 3}
     props = {"type": "lightslice", "columns": 1000, "max_slice_size": 16, **common}
     img, integ = render(scene, props, seed=2)
@@ -23,7 +23,7 @@ def test_all_columns_reproduce_reference(cbox_path):
 def test_near_full_budget_is_close_to_reference(cbox_path):
     # One column short of n: the full pipeline runs (slicing, R, clustering, refinement) and must be
     # within a fraction of a percent of the reference.
-    scene = load(cbox_path, 24, 24, 2, max_depth=3)
+    scene = load(cbox_path, 24, 24, 2)
     common = {"num_vpls": 600, "max_depth": 3}
     props = {"type": "lightslice", "columns": 599, "max_slice_size": 16, **common}
     img, integ = render(scene, props, seed=2)
@@ -37,7 +37,7 @@ def test_near_full_budget_is_close_to_reference(cbox_path):
 @pytest.mark.parametrize("scene_name, bound", [("cbox/cbox.xml", 0.03), ("sponza/sunsky.xml", 0.03),
                                                ("sponza/envmap.xml", 0.04)])
 def test_default_error_against_reference(scene_name, bound):
-    scene = load(scene_name, 128, 72, 2, max_depth=8)
+    scene = load(scene_name, 128, 72, 2)
     img, integ = render(scene, {"type": "lightslice", "num_vpls": 20000}, seed=0)
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 20000}, seed=0)
     err = metrics.avg_relative_error(img, ref)
@@ -47,7 +47,7 @@ def test_default_error_against_reference(scene_name, bound):
 
 
 def test_stats_and_pictures(cbox_path):
-    scene = load(cbox_path, 32, 24, 2, max_depth=4)
+    scene = load(cbox_path, 32, 24, 2)
     _, integ = render(scene, {"type": "lightslice", "num_vpls": 2000, "columns": 50, "max_slice_size": 64})
     st = integ.last_stats
     for key in ("slices", "rows", "columns", "vpls", "rays_per_pixel", "shadow_rays"):
@@ -80,7 +80,7 @@ def test_bad_properties(prop, value):
 
 
 def test_deterministic(cbox_path):
-    scene = load(cbox_path, 16, 16, 2, max_depth=3)
+    scene = load(cbox_path, 16, 16, 2)
     props = {"type": "lightslice", "num_vpls": 500, "columns": 40, "max_slice_size": 32}
     a, _ = render(scene, props, seed=4)
     b, _ = render(scene, props, seed=4)

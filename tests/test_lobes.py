@@ -258,7 +258,7 @@ def test_no_lobes_on_lambertian(cbox_path):
 def test_lobes_lower_glossy_error():
     """Where gather points have a lobe cone (staircase2's polished floor), the exact cone sums cut
     LightSlice's error against the brute force by more than half, and the whole image is no worse."""
-    scene = load(STAIRCASE, 128, 72, 2, max_depth=8)
+    scene = load(STAIRCASE, 128, 72, 2)
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 20000}, seed=0)
     errs, floor = {}, {}
     for lobes in (True, False):
@@ -285,7 +285,7 @@ def test_near_full_budget_glossy_is_close_to_reference():
     # One column short of n on a glossy scene: the cone sums, the masked R and the glossy gather
     # points' K resampled choices (their slots and 1/K weights) together stay unbiased and beat the
     # paper's pipeline. (Not exact even so: VPLs no sampled row sees share one cluster.)
-    scene = load(STAIRCASE, 32, 18, 2, max_depth=8)
+    scene = load(STAIRCASE, 32, 18, 2)
     # clamp 0.01 of the gather points' box: with only 800 VPLs a shorter clamp's 1/d^2 spikes make the
     # image mean too noisy for a 1 % bound
     # and every generated VPL kept: at 800 VPLs the importance selection's re-weighted VPLs would

@@ -10,7 +10,7 @@ from lightslice_mi.io import metrics
 
 
 def test_all_columns_reproduce_reference(cbox_path):
-    scene = load(cbox_path, 24, 24, 2, max_depth=3)
+    scene = load(cbox_path, 24, 24, 2)
     common = {"num_vpls": 600, "max_depth": 3}
     img, _ = render(scene, {"type": "mrcs", "rows": 300, "columns": 1000, **common}, seed=2)
     ref, _ = render(scene, {"type": "vpl", **common}, seed=2)
@@ -18,7 +18,7 @@ def test_all_columns_reproduce_reference(cbox_path):
 
 
 def test_generous_budget_cornell_box(cbox_path):
-    scene = load(cbox_path, 64, 64, 2, max_depth=8)
+    scene = load(cbox_path, 64, 64, 2)
     img, _ = render(scene, {"type": "mrcs", "num_vpls": 10000, "rows": 600, "columns": 3000}, seed=0)
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 10000}, seed=0)
     err = metrics.avg_relative_error(img, ref)
@@ -26,7 +26,7 @@ def test_generous_budget_cornell_box(cbox_path):
 
 
 def test_moderate_budget_real_scene():
-    scene = load("sponza/sunsky.xml", 96, 54, 1, max_depth=8)
+    scene = load("sponza/sunsky.xml", 96, 54, 1)
     img, integ = render(scene, {"type": "mrcs", "num_vpls": 10000, "rows": 300, "columns": 900}, seed=0)
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 10000}, seed=0)
     ratio = metrics.mean_radiance_ratio(img, ref)

@@ -58,7 +58,7 @@ def test_aim_levels_cover_the_scene():
 
 @pytest.fixture(scope="module")
 def window_scene():
-    return load(WINDOW_SUNSKY, 32, 18, 2, max_depth=8)
+    return load(WINDOW_SUNSKY, 32, 18, 2)
 
 
 def test_window_room_vpl_matches_path(window_scene):

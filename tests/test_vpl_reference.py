@@ -11,7 +11,7 @@ from lightslice_mi.io import metrics
 
 @pytest.fixture(scope="module")
 def cbox_direct(cbox_path):
-    scene = load(cbox_path, 32, 32, 256, max_depth=2)
+    scene = load(cbox_path, 32, 32, 256)
     img, integ = render(scene, {"type": "vpl", "num_vpls": 5000, "max_depth": 2}, seed=1)
     return scene, img, integ
 
@@ -28,7 +28,7 @@ def test_direct_lighting_matches_mitsuba(cbox_direct, reference):
 
 @pytest.mark.parametrize("scene_name, size", [("cbox/cbox.xml", (32, 32)), ("sponza/envmap.xml", (48, 27))])
 def test_global_illumination_mean_matches_path(scene_name, size):
-    scene = load(scene_name, *size, 16, max_depth=8)
+    scene = load(scene_name, *size, 16)
     img, integ = render(scene, {"type": "vpl", "num_vpls": 20000, "max_depth": 8}, seed=1)
     assert integ.last_stats["vpls_indirect"] > 0
     ref = render_mitsuba(scene, "path", spp=2048, max_depth=8, seed=5)
@@ -38,7 +38,7 @@ def test_global_illumination_mean_matches_path(scene_name, size):
 
 
 def test_same_seed_same_image(cbox_path):
-    scene = load(cbox_path, 16, 16, 2, max_depth=4)
+    scene = load(cbox_path, 16, 16, 2)
     props = {"type": "vpl", "num_vpls": 400, "max_depth": 4}
     a, ia = render(scene, props, seed=7)
     b, ib = render(scene, props, seed=7)
@@ -52,7 +52,7 @@ def test_same_seed_same_image(cbox_path):
 
 
 def test_stats_are_reported(cbox_path):
-    scene = load(cbox_path, 16, 16, 2, max_depth=4)
+    scene = load(cbox_path, 16, 16, 2)
     _, integ = render(scene, {"type": "vpl", "num_vpls": 1000, "max_depth": 4})
     s = integ.last_stats
     assert s["vpls"] == 1000 and s["vpls_direct"] + s["vpls_indirect"] == 1000
