@@ -73,18 +73,6 @@ _KEPT: dict[str, mi.Scene] = {}
 _LOADS = {"loaded": 0, "resized": 0}
 
 
-def pytest_sessionfinish(session) -> None:
-    # a pytest-xdist worker hands its counts to the controller (pytest_testnodedown)
-    out = getattr(session.config, "workeroutput", None)
-    if out is not None:
-        out["scene_loads"] = dict(_LOADS)
-
-
-def pytest_testnodedown(node, error) -> None:
-    for key, count in getattr(node, "workeroutput", {}).get("scene_loads", {}).items():
-        _LOADS[key] += count
-
-
 def pytest_terminal_summary(terminalreporter) -> None:
     terminalreporter.write_line(f"scene files loaded: {_LOADS['loaded']}, reused: {_LOADS['resized']}")
 
