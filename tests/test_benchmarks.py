@@ -1,4 +1,7 @@
-"""Smoke test of the benchmark command: ``python -m benchmarks.run --quick`` writes every output."""
+"""Smoke test of the benchmark command: ``python -m benchmarks.run --quick`` writes every output.
+
+One scene (chosen by its paper name, Sanmiguel): the harness is the same for every scene, and each
+further scene compiles its own kernels (about a minute with an empty kernel cache)."""
 
 from __future__ import annotations
 
@@ -12,7 +15,7 @@ import pytest
 from conftest import SCENES
 
 ROOT = Path(__file__).resolve().parents[1]
-QUICK_SCENES = ["sponza/sunsky.xml", "staircase2/scene.xml"]
+QUICK_SCENES = ["sponza/sunsky.xml"]  # --scenes Sanmiguel
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +26,8 @@ def quick_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     out = tmp_path_factory.mktemp("bench")
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.run", "--quick", "--out", str(out)], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.run", "--quick", "--scenes", "Sanmiguel",
+                           "--out", str(out)], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=900)
     return out, proc
 
@@ -62,7 +66,7 @@ def test_table2_outputs(quick_run) -> None:
 def test_figures_exist(quick_run) -> None:
     out, _ = quick_run
     names = ["fig1.png", "scaling.png", "scaling.md", "scaling.json"]
-    for key in ("sponza-sunsky", "staircase2"):  # benchmarks.run.scene_key of QUICK_SCENES
+    for key in ("sponza-sunsky",):  # benchmarks.run.scene_key of QUICK_SCENES
         names += [f"fig3_{key}.png", f"fig4_{key}.png", f"fig5_{key}.png"]
     for name in names:
         path = out / name
