@@ -110,8 +110,8 @@ def sample_gather_points(
     dr.eval(ray, weight, pos)
     film = sensor.film()
     grid = film.crop_size() + (2 * film.rfilter().border_size() if film.sample_border() else 0)
-    return _trace(scene, ray, weight, pos, sampler.next_1d, sampler.next_2d, max_depth,
-                  sampler.sample_count(), (int(grid[0]), int(grid[1])))
+    return _trace(scene, ray, weight, pos, sampler.next_1d, sampler.next_2d, sampler.schedule_state,
+                  max_depth, sampler.sample_count(), (int(grid[0]), int(grid[1])))
 
 
 def _set_window(sensor: mi.Sensor, offset: tuple[int, int], size: tuple[int, int]) -> None:
@@ -165,13 +165,18 @@ def sample_survey(scene: mi.Scene, sensor: mi.Sensor, count: int, max_depth: int
         dr.eval(ray, weight, pos)
     return _trace(scene, ray, mi.Spectrum(weight), pos, rng.next_float32,
                   lambda active: mi.Point2f(rng.next_float32(active), rng.next_float32(active)),
-                  max_depth, 1, (side, side))
+                  lambda: dr.schedule(rng), max_depth, 1, (side, side))
 
 
 def _trace(scene: mi.Scene, ray: mi.RayDifferential3f, weight: mi.Spectrum, pos: mi.Vector2f,
            next_1d: Callable[[mi.Bool], mi.Float], next_2d: Callable[[mi.Bool], mi.Point2f],
-           max_depth: int, spp: int, grid: tuple[int, int]) -> GatherPoints:
-    """Camera paths from ``ray`` through delta surfaces to their first non-delta surface."""
+           schedule_rng: Callable[[], None], max_depth: int, spp: int,
+           grid: tuple[int, int]) -> GatherPoints:
+    """Camera paths from ``ray`` through delta surfaces to their first non-delta surface.
+
+    The random state is evaluated with each bounce (``schedule_rng``), so that every bounce after
+    the first starts from stored arrays: its kernel is then the same for each bounce and for either
+    random source (a sampler's PCG32, the survey's), and compiles once."""
     width = dr.width(pos)
     throughput = mi.Spectrum(weight)
     emission = mi.Spectrum(0.0)
@@ -203,6 +208,7 @@ def _trace(scene: mi.Scene, ray: mi.RayDifferential3f, weight: mi.Spectrum, pos:
         ray = si.spawn_ray(si.to_world(bs.wo))
         depth = dr.select(active, depth + 1, depth)
         dr.schedule(si_out, bsdf_out, throughput, emission, depth, active, found, ray)
+        schedule_rng()
         if not dr.any(active):
             break
 

@@ -546,6 +546,9 @@ def generate_vpls(scene: mi.Scene, num_vpls: int, max_depth: int, seed: int,
         ind, paths = sample_indirect_vpls(scene, table, n_indirect, max_depth, seed, aim)
         if ind:
             parts.append(ind)
+    # one kernel for each part's fields: concatenated one at a time, a part's unevaluated fields would
+    # each repeat its emitter or BSDF calls in a kernel of their own
+    dr.eval(*(v for p in parts for v in p.values()))
     data = {k: _concat([p[k] for p in parts]) for k in parts[0]}
     dr.eval(*data.values())
     n_ind = dr.width(data["kind"]) - n_direct

@@ -139,51 +139,116 @@ def vpl_emission_scales(vpls: VPLs, scene: mi.Scene | None = None) -> dict[str, 
     (n, 3) world directions; ``two_sided`` (n,) bool.
     """
     n = vpls.count
-    kind = vpls.kind
-    ctx = mi.BSDFContext(mi.TransportMode.Importance)
-    is_ind = kind == VPLKind.INDIRECT
-    si = vpls.si
-    bsdf = vpls.bsdf
-    wi = si.wi
-    side = dr.select(wi.z < 0, -1.0, 1.0)
-    one = mi.Spectrum(1.0) + dr.zeros(mi.Spectrum, n)
-    zero = dr.zeros(mi.Spectrum, n)
+    is_point = vpls.kind == VPLKind.POINT
+    parts = [_emission_scales(vpls, c0, min(n, c0 + ch))
+             for ch in [max(1, PROBE_LANES // len(_PROBES))] for c0 in range(0, max(n, 1), ch)]
+    out = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+    if dr.any(is_point):
+        s_pt = _point_intensity(vpls, is_point, scene)
+        s_pt = dr.select(dr.isfinite(s_pt) & (dr.max(s_pt) > 0), s_pt, mi.Spectrum(1.0))
+        pt = np.array(is_point, dtype=bool)
+        s_pt = np.array(s_pt, dtype=np.float64).T.reshape(n, -1)
+        out["e"][pt] = s_pt[pt]
+        out["sd"][pt] = s_pt[pt]
+    return out
 
-    def probe(wo_local: mi.Vector3f) -> mi.Spectrum:
-        f = bsdf.eval(ctx, si, wo_local, is_ind)
-        return dr.select(dr.isfinite(f), f, 0.0) / dr.maximum(dr.abs(wo_local.z), 1e-2)
 
-    flags = bsdf.flags()
-    trans = is_ind & (mi.has_flag(flags, mi.BSDFFlags.DiffuseTransmission)
-                      | mi.has_flag(flags, mi.BSDFFlags.GlossyTransmission))
-    mirror = dr.normalize(mi.Vector3f(-wi.x, -wi.y, wi.z))
-    # Probes: (value, cos of the angle to the lobe direction).
-    probes = []
+#: Probe families of :func:`_emission_scales` (the direction each probe's constants c0..c3 give).
+HEMISPHERE, MIRRORED, BACK, RING = 0, 1, 2, 3
+
+
+def _probe_rows() -> list[tuple[int, float, float, float, float]]:
+    """The emission probes (family, c0..c3): each hemisphere direction (c0, c1, c2) and, for
+    transmissive BSDFs, its mirror image below the surface; the direction back through the surface;
+    the rings about the lobe (c0, c1) = (cos, sin) of the azimuth, (c2, c3) of the angle."""
+    rows = []
     for d in _hemisphere_probes():
-        w = mi.Vector3f(d[0], d[1], d[2] * side)
-        probes.append((probe(w), dr.dot(w, mirror)))
-        probes.append((dr.select(trans, probe(mi.Vector3f(w.x, w.y, -w.z)), zero), mi.Float(-1.0)))
-    probes.append((dr.select(trans, probe(-wi), zero), mi.Float(-1.0)))
-    f_normal = probes[0][0]
-    m1, m2 = mi.coordinate_system(mirror)
+        rows.append((HEMISPHERE, *d, 0.0))
+        rows.append((MIRRORED, *d, 0.0))
+    rows.append((BACK, 0.0, 0.0, 0.0, 0.0))
     for alpha in LOBE_RINGS:
         a = np.radians(alpha)
         for k in range(8 if alpha > 0 else 1):
             phi = k * np.pi / 4
-            tangent = m1 * float(np.cos(phi)) + m2 * float(np.sin(phi))
-            probes.append((probe(mirror * float(np.cos(a)) + tangent * float(np.sin(a))),
-                           mi.Float(float(np.cos(a)))))
+            rows.append((RING, float(np.cos(phi)), float(np.sin(phi)), float(np.cos(a)), float(np.sin(a))))
+    return rows
+
+
+_PROBES = _probe_rows()
+#: Most (VPL, probe) lanes per launch of the emission probes (a spectrum of 12 bytes each).
+PROBE_LANES = 1 << 22
+
+
+def _emission_scales(vpls: VPLs, c0: int, c1: int) -> dict[str, np.ndarray]:
+    """:func:`vpl_emission_scales` without the POINT VPLs' intensities, for the VPLs c0 .. c1 - 1.
+
+    Every probe of every VPL is one lane of a single BSDF call (one virtual call in the kernel
+    instead of one per probe, so the kernel compiles in a fraction of the time); a lane's direction
+    is its probe's family evaluated with the probe's constants, in the same arithmetic as a call per
+    probe would use."""
+    n = c1 - c0
+    P = len(_PROBES)
+    rows = np.array(_PROBES, dtype=np.float64)
+    fam_t = mi.UInt32(rows[:, 0].astype(np.uint32))
+    c_t = [mi.Float(rows[:, k].astype(np.float32)) for k in range(1, 5)]
+    ctx = mi.BSDFContext(mi.TransportMode.Importance)
+    item = dr.arange(mi.UInt32, n) + dr.opaque(mi.UInt32, c0)
+    kind = dr.gather(mi.UInt32, vpls.kind, item)
+    is_ind = kind == VPLKind.INDIRECT
+    si = dr.gather(mi.SurfaceInteraction3f, vpls.si, item)
+    bsdf = dr.gather(mi.BSDFPtr, vpls.bsdf, item)
+    flags = bsdf.flags()
+    trans = is_ind & (mi.has_flag(flags, mi.BSDFFlags.DiffuseTransmission)
+                      | mi.has_flag(flags, mi.BSDFFlags.GlossyTransmission))
+    dr.eval(trans)
+
+    lane = dr.arange(mi.UInt32, P * n)
+    width = dr.opaque(mi.UInt32, n)
+    k = lane // width
+    i = lane - k * width
+    fam = dr.gather(mi.UInt32, fam_t, k)
+    ca, cb, cc, cd = (dr.gather(mi.Float, t, k) for t in c_t)
+    si_l = dr.gather(mi.SurfaceInteraction3f, si, i)
+    bsdf_l = dr.gather(mi.BSDFPtr, bsdf, i)
+    ind_l = dr.gather(mi.Bool, is_ind, i)
+    trans_l = dr.gather(mi.Bool, trans, i)
+    wi = si_l.wi
+    side = dr.select(wi.z < 0, -1.0, 1.0)
+    mirror = dr.normalize(mi.Vector3f(-wi.x, -wi.y, wi.z))
+    m1, m2 = mi.coordinate_system(mirror)
+    hemi = mi.Vector3f(ca, cb, cc * side)
+    ring = mirror * cc + (m1 * ca + m2 * cb) * cd
+    w = dr.select(fam == HEMISPHERE, hemi,
+                  dr.select(fam == MIRRORED, mi.Vector3f(hemi.x, hemi.y, -hemi.z),
+                            dr.select(fam == BACK, -wi, ring)))
+    f = bsdf_l.eval(ctx, si_l, w, ind_l)
+    val = dr.select(dr.isfinite(f), f, 0.0) / dr.maximum(dr.abs(w.z), 1e-2)
+    val = dr.select((fam == MIRRORED) | (fam == BACK), dr.select(trans_l, val, 0.0), val)
+    cos_lobe = dr.select(fam == HEMISPHERE, dr.dot(w, mirror), dr.select(fam == RING, cc, -1.0))
+    dr.eval(val, cos_lobe)
+
+    def probe(p: int) -> tuple[mi.Spectrum, mi.Float]:
+        at = dr.arange(mi.UInt32, n) + dr.opaque(mi.UInt32, p * n)
+        return dr.gather(mi.Spectrum, val, at), dr.gather(mi.Float, cos_lobe, at)
+
+    probes = [probe(p) for p in range(P)]
+    one = mi.Spectrum(1.0) + dr.zeros(mi.Spectrum, n)
+    zero = dr.zeros(mi.Spectrum, n)
+    wi = si.wi
+    side = dr.select(wi.z < 0, -1.0, 1.0)
+    mirror = dr.normalize(mi.Vector3f(-wi.x, -wi.y, wi.z))
+    f_normal = probes[0][0]
     # Radial profile: L_k = largest probe at angles >= a_k from the lobe (non-increasing in k).
     levels = []
     for alpha in LOBE_RINGS:
         cos_a = float(np.cos(np.radians(alpha))) + 1e-6
         level = dr.zeros(mi.Spectrum, n)
-        for val, c in probes:
-            level = dr.maximum(level, dr.select(c <= cos_a, val, 0.0))
+        for v, c in probes:
+            level = dr.maximum(level, dr.select(c <= cos_a, v, 0.0))
         levels.append(level)
     s_all = levels[0]
     s_d = levels[-1]
-    s_g = [levels[k] - levels[k + 1] for k in range(LOBE_LEVELS)]
+    s_g = [levels[q] - levels[q + 1] for q in range(LOBE_LEVELS)]
     # A VPL whose probes all vanish still gets a white-diffuse scale: never a zero bound by accident.
     dead = dr.max(s_all) <= 0
     s_d = dr.select(dead, mi.Spectrum(dr.inv_pi), s_d)
@@ -193,16 +258,10 @@ def vpl_emission_scales(vpls: VPLs, scene: mi.Scene | None = None) -> dict[str, 
     e = dr.select(is_ind, e_ind, one)
     sd = dr.select(is_ind, s_d, one)
     sg = [dr.select(is_ind, g, zero) for g in s_g]
-    lobe = dr.select(is_ind, si.to_world(mirror), vpls.n)
-    normal = dr.select(is_ind, si.sh_frame.n * side, vpls.n)
-
-    is_point = kind == VPLKind.POINT
-    if dr.any(is_point):
-        s_pt = _point_intensity(vpls, is_point, scene)
-        s_pt = dr.select(dr.isfinite(s_pt) & (dr.max(s_pt) > 0), s_pt, one)
-        e = dr.select(is_point, s_pt, e)
-        sd = dr.select(is_point, s_pt, sd)
-    dr.eval(e, sd, sg, lobe, normal, trans)
+    vn = dr.gather(mi.Vector3f, vpls.n, item)
+    lobe = dr.select(is_ind, si.to_world(mirror), vn)
+    normal = dr.select(is_ind, si.sh_frame.n * side, vn)
+    dr.eval(e, sd, sg, lobe, normal)
 
     def host(x):
         return np.array(x, dtype=np.float64).T.reshape(n, -1)
@@ -210,7 +269,7 @@ def vpl_emission_scales(vpls: VPLs, scene: mi.Scene | None = None) -> dict[str, 
     return {
         "e": host(e), "sd": host(sd), "sg": np.stack([host(g) for g in sg], axis=1),
         "normal": host(normal), "lobe": host(lobe),
-        "two_sided": np.array(trans | is_point, dtype=bool),
+        "two_sided": np.array(trans | (kind == VPLKind.POINT), dtype=bool),
     }
 
 

@@ -43,7 +43,7 @@ norms), and a representative inside K_i contributes nothing. Both parts are unbi
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import drjit as dr
@@ -129,48 +129,83 @@ def mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
     return mi.Vector3f(-si.wi.x, -si.wi.y, si.wi.z)
 
 
-#: ``ring_peak(a)`` of :func:`probe_lobe`.
-RingPeak = Callable[[float], mi.Float]
+#: Most (gather point, direction) lanes per launch of :func:`probe_lobe` (4 bytes each).
+PROBE_LANES = 1 << 22
+#: Directions of :func:`probe_lobe`'s lanes: the mirror direction, the normal, and on a ring.
+MIRROR_DIR, NORMAL_DIR, RING_DIR = 0, 1, 2
 
 
 def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | bool,
-               ctx: mi.BSDFContext) -> tuple[RingPeak, mi.Float, mi.Float]:
-    """The probe both cones and lobe widths start from: ``(ring_peak, peak, smooth)``. With f(d) the
-    luminance of the BSDF towards local direction d, ``ring_peak(a)`` is the largest f on four
-    directions at angle a from the mirror direction r_i (the first pair along the horizontal tangent
-    t1, so that they stay above the surface), ``peak`` is f(r_i) and ``smooth`` the smooth
-    (diffuse) level: the least of f at the normal and at ``SMOOTH_ANGLE`` from r_i along t1."""
-    r = mirror(si)
-    up = mi.Vector3f(0.0, 0.0, 1.0)
-    c = dr.cross(r, up)
-    t1 = dr.select(dr.squared_norm(c) > 1e-8, dr.normalize(c), mi.Vector3f(1.0, 0.0, 0.0))
-    t2 = dr.normalize(dr.cross(r, t1))
+               ctx: mi.BSDFContext, angles: tuple[float, ...],
+               idx: mi.UInt32 | None = None) -> tuple[list[mi.Float], mi.Float, mi.Float]:
+    """The probe both cones and lobe widths start from: ``(rings, peak, smooth)``, evaluated, for the
+    points ``idx`` of ``si`` / ``bsdf`` / ``active`` (all where None). With f(d) the luminance of
+    the BSDF towards local direction d, ``rings[k]`` is the largest f on four directions at angle
+    ``angles[k]`` from the mirror direction r_i (the first pair along the horizontal tangent t1, so
+    that they stay above the surface), ``peak`` is f(r_i) and ``smooth`` the smooth (diffuse)
+    level: the least of f at the normal and at ``SMOOTH_ANGLE`` from r_i along t1.
 
-    def f(d: mi.Vector3f) -> mi.Float:
-        return luminance(bsdf.eval(ctx, si, d, active))
-
-    def ring(a: float) -> list[mi.Vector3f]:
+    Every (point, direction) pair is a lane of one BSDF call, so the kernel holds one virtual call
+    instead of one per direction and compiles in a fraction of the time; the points go in launches
+    of at most ``PROBE_LANES`` lanes."""
+    rows = [(MIRROR_DIR, 0, 1.0, 0.0), (NORMAL_DIR, 0, 1.0, 0.0)]
+    for a in (SMOOTH_ANGLE, *angles):
         ca, sa = np.cos(a), np.sin(a)
-        return [r * ca + t * (s * sa) for t in (t1, t2) for s in (1.0, -1.0)]
+        rows += [(RING_DIR, t, ca, sg * sa) for t in (0, 1) for sg in (1.0, -1.0)]
+    rows = rows[:4] + rows[6:]  # of the smooth ring, the pair along t1
+    P = len(rows)
+    table = np.array(rows, dtype=np.float64)
+    fam_t, tan_t = mi.UInt32(table[:, 0].astype(np.uint32)), mi.UInt32(table[:, 1].astype(np.uint32))
+    ca_t, sa_t = mi.Float(table[:, 2].astype(np.float32)), mi.Float(table[:, 3].astype(np.float32))
+    n = dr.width(bsdf) if idx is None else dr.width(idx)
+    out = [dr.zeros(mi.Float, n) for _ in range(len(angles) + 2)]
+    chunk = max(1, PROBE_LANES // P)
+    for c0 in range(0, n, chunk):
+        w = min(chunk, n - c0)
+        lane = dr.arange(mi.UInt32, P * w)
+        width = dr.opaque(mi.UInt32, w)
+        k = lane // width
+        item = lane - k * width + dr.opaque(mi.UInt32, c0)
+        src = item if idx is None else dr.gather(mi.UInt32, idx, item)
+        si_l = dr.gather(mi.SurfaceInteraction3f, si, src)
+        bsdf_l = dr.gather(mi.BSDFPtr, bsdf, src)
+        act = dr.gather(mi.Bool, active, src) if isinstance(active, mi.Bool) else mi.Bool(active)
+        fam = dr.gather(mi.UInt32, fam_t, k)
+        r = mirror(si_l)
+        up = mi.Vector3f(0.0, 0.0, 1.0)
+        c = dr.cross(r, up)
+        t1 = dr.select(dr.squared_norm(c) > 1e-8, dr.normalize(c), mi.Vector3f(1.0, 0.0, 0.0))
+        t2 = dr.normalize(dr.cross(r, t1))
+        t = dr.select(dr.gather(mi.UInt32, tan_t, k) == 1, t2, t1)
+        ring = r * dr.gather(mi.Float, ca_t, k) + t * dr.gather(mi.Float, sa_t, k)
+        d = dr.select(fam == MIRROR_DIR, r, dr.select(fam == NORMAL_DIR, up, ring))
+        f = luminance(bsdf_l.eval(ctx, si_l, d, act))
+        dr.eval(f)
 
-    def ring_peak(a: float) -> mi.Float:
-        p1, p2, p3, p4 = (f(d) for d in ring(a))
-        return dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4))
-
-    s1, s2 = (f(d) for d in ring(SMOOTH_ANGLE)[:2])
-    return ring_peak, f(r), dr.minimum(f(up), dr.minimum(s1, s2))
+        base = dr.arange(mi.UInt32, w)
+        at = [dr.gather(mi.Float, f, base + dr.opaque(mi.UInt32, p * w)) for p in range(P)]
+        peak, f_up, s1, s2 = at[:4]
+        vals = [dr.minimum(f_up, dr.minimum(s1, s2)), peak]
+        for q in range(len(angles)):
+            p1, p2, p3, p4 = at[4 + 4 * q:8 + 4 * q]
+            vals.append(dr.maximum(dr.maximum(p1, p2), dr.maximum(p3, p4)))
+        dst = dr.arange(mi.UInt32, w) + dr.opaque(mi.UInt32, c0)
+        for o, v in zip(out, vals, strict=True):
+            dr.scatter(o, v, dst)
+        dr.eval(out)
+    return out[2:], out[1], out[0]
 
 
 def _probe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool,
            ctx: mi.BSDFContext) -> tuple[mi.Vector3f, mi.Float, tuple[mi.Float, ...], mi.Float]:
-    ring_peak, peak, smooth = probe_lobe(si, bsdf, active, ctx)
+    rings, peak, smooth = probe_lobe(si, bsdf, active, ctx, LOBE_ANGLES)
     excess = peak - smooth
     profile = [dr.maximum(excess, 0.0)]
     narrow = active & (excess > PEAK_GAIN * smooth) & (excess > 0.0)
     cos_c = mi.Float(NO_CONE)
     found = mi.Bool(False)
-    for a in LOBE_ANGLES:
-        g = ring_peak(a) - smooth
+    for a, ring_peak in zip(LOBE_ANGLES, rings, strict=True):
+        g = ring_peak - smooth
         profile.append(dr.maximum(g, 0.0))
         inside = narrow & ~found & (g <= dr.maximum(LOBE_TAIL * smooth, 1e-3 * excess))
         cos_c = dr.select(inside, float(np.cos(a)), cos_c)

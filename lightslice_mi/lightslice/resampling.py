@@ -210,18 +210,17 @@ def lobe_widths(gp: GatherPoints, gids: np.ndarray, axes: bool = False):
     out, axis = dr.zeros(mi.Float, gp.m), dr.zeros(mi.Vector3f, gp.m)
     if len(gids):
         idx = mi.UInt32(gids.astype(np.uint32))
-        si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
-        bsdf = dr.gather(mi.BSDFPtr, gp.bsdf, idx)
-        ring_peak, peak, smooth = probe_lobe(si, bsdf, True, mi.BSDFContext())
+        rings, peak, smooth = probe_lobe(gp.si, gp.bsdf, True, mi.BSDFContext(), WIDTH_ANGLES, idx)
         half = smooth + 0.5 * (peak - smooth)
         width = mi.Float(SMOOTH_WIDTH)
         found = ~(peak > 2.0 * smooth)
-        for a in WIDTH_ANGLES:
-            fall = ~found & (ring_peak(a) <= half)
+        for a, ring_peak in zip(WIDTH_ANGLES, rings, strict=True):
+            fall = ~found & (ring_peak <= half)
             width = dr.select(fall, a, width)
             found |= fall
         dr.scatter(out, width, idx)
         if axes:
+            si = dr.gather(mi.SurfaceInteraction3f, gp.si, idx)
             dr.scatter(axis, si.to_world(mirror(si)), idx)
     dr.eval(out, axis)
     return (out, axis) if axes else out
