@@ -428,7 +428,7 @@ def _trace_particles(scene: mi.Scene, table: EmitterTable, paths: int, max_depth
         active &= si.is_valid()
         bsdf = si.bsdf(ray)
         store = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-        dr.eval(si, bsdf, beta, store)
+        dr.eval(si, bsdf, beta, store, active)
         sel = dr.compress(store)
         if dr.width(sel) > 0:
             deposits.append({
@@ -439,18 +439,23 @@ def _trace_particles(scene: mi.Scene, table: EmitterTable, paths: int, max_depth
             })
         if bounce + 1 > max_depth - 2:
             break
+        # The draws are evaluated apart, and roulette is switched by an opaque flag, so that every
+        # bounce's sampling kernel is the same one (compiled once, not once per kind of bounce).
         if bounce == 1:
-            bs, w = bsdf.sample(ctx, si, u_lobe, u_bsdf, active)
+            u1, u2 = u_lobe, u_bsdf
         else:
             u1 = rng.next_float32()
-            bs, w = bsdf.sample(ctx, si, u1, mi.Point2f(rng.next_float32(), rng.next_float32()), active)
+            u2 = mi.Point2f(rng.next_float32(), rng.next_float32())
+        roulette = bounce >= rr_depth
+        u_rr = rng.next_float32() if roulette else dr.zeros(mi.Float, paths)
+        dr.eval(u1, u2, u_rr, rng)
+        bs, w = bsdf.sample(ctx, si, u1, u2, active)
         beta = beta * w
         active &= dr.max(beta) > 0
-        if bounce >= rr_depth:
-            q = dr.minimum(dr.max(beta) / beta0, 0.95)
-            survive = rng.next_float32() < q
-            beta = beta / dr.maximum(q, 1e-8)
-            active &= survive
+        on = dr.opaque(mi.Bool, roulette)
+        q = dr.minimum(dr.max(beta) / beta0, 0.95)
+        beta = dr.select(on, beta / dr.maximum(q, 1e-8), beta)
+        active &= ~on | (u_rr < q)
         ray = si.spawn_ray(si.to_world(bs.wo))
         dr.eval(ray, beta, active, rng)
         if not dr.any(active):
