@@ -23,6 +23,7 @@ import mitsuba as mi
 import numpy as np
 from mitsuba.ad.integrators.common import ADIntegrator
 
+from lightslice_mi.core.probes import probe_lanes, probe_launches, probe_rows
 from lightslice_mi.core.rng import Stream, pcg32
 
 
@@ -68,10 +69,6 @@ class GatherPoints:
         return dr.width(self.valid)
 
 
-#: Most (point, probe) lanes per launch of :func:`lambertian_probe` (12 bytes each).
-PROBE_LANES = 1 << 22
-
-
 def lambertian_probe(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, ctx: mi.BSDFContext,
                      active: mi.Bool) -> tuple[mi.Bool, mi.Spectrum]:
     """Detect, per lane, a BSDF that behaves as a Lambertian lobe around ``si.sh_frame``.
@@ -81,8 +78,7 @@ def lambertian_probe(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, ctx: mi.BSDF
     directions must match that law to 1e-4: glossy lobes, normal maps and other frame-perturbing
     wrappers fail it and keep the exact BSDF call in the matrix kernel. This saves a virtual call per
     matrix element on the (typically most) diffuse rows and columns.
-    The four probes of a point are lanes of one BSDF call (one virtual call in the kernel, not
-    four), in launches of at most ``PROBE_LANES`` lanes.
+    The four probes of a point are lanes of one BSDF call (:mod:`lightslice_mi.core.probes`).
     """
     probes = np.array([(0.0, 0.0, 1.0), (0.8660254, 0.0, 0.5), (0.0, -0.6, 0.8),
                        (-0.28, 0.96 * 0.5, 0.96 * 0.8660254)], dtype=np.float32)
@@ -91,22 +87,17 @@ def lambertian_probe(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, ctx: mi.BSDF
     n = dr.width(bsdf)
     lambert, f0_out = dr.zeros(mi.Bool, n), dr.zeros(mi.Spectrum, n)
     per_point = dr.width(active) > 1
-    chunk = max(1, PROBE_LANES // P)
-    for c0 in range(0, n, chunk):
-        w = min(chunk, n - c0)
-        lane = dr.arange(mi.UInt32, P * w)
-        width = dr.opaque(mi.UInt32, w)
-        k = lane // width
-        i = lane - k * width + dr.opaque(mi.UInt32, c0)
+    for c0, w in probe_launches(n, P):
+        k, j = probe_lanes(P, w)
+        i = j + dr.opaque(mi.UInt32, c0)
         si_l = dr.gather(mi.SurfaceInteraction3f, si, i)
         act = dr.gather(mi.Bool, active, i) if per_point else mi.Bool(active)
         side = dr.select(mi.Frame3f.cos_theta(si_l.wi) >= 0, 1.0, -1.0)
         x, y, z = (dr.gather(mi.Float, t, k) for t in table)
         f = dr.gather(mi.BSDFPtr, bsdf, i).eval(ctx, si_l, mi.Vector3f(x, y, z * side), act)
         dr.eval(f)
-        base = dr.arange(mi.UInt32, w)
-        at = [dr.gather(mi.Spectrum, f, base + dr.opaque(mi.UInt32, p * w)) for p in range(P)]
-        item = base + dr.opaque(mi.UInt32, c0)
+        at = probe_rows(mi.Spectrum, f, P, w)
+        item = dr.arange(mi.UInt32, w) + dr.opaque(mi.UInt32, c0)
         f0 = at[0]
         ok = (dr.gather(mi.Bool, active, item) if per_point else mi.Bool(active)) & (dr.max(f0) > 0.0)
         for p in range(1, P):

@@ -42,6 +42,7 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.core.color import luminance_np
+from lightslice_mi.core.probes import probe_lanes, probe_launches, probe_rows
 from lightslice_mi.core.rng import Stream, numpy_rng
 from lightslice_mi.core.vpl import VPLKind, VPLs
 
@@ -140,8 +141,7 @@ def vpl_emission_scales(vpls: VPLs, scene: mi.Scene | None = None) -> dict[str, 
     """
     n = vpls.count
     is_point = vpls.kind == VPLKind.POINT
-    parts = [_emission_scales(vpls, c0, min(n, c0 + ch))
-             for ch in [max(1, PROBE_LANES // len(_PROBES))] for c0 in range(0, max(n, 1), ch)]
+    parts = [_emission_scales(vpls, c0, w) for c0, w in list(probe_launches(n, len(_PROBES))) or [(0, 0)]]
     out = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
     if dr.any(is_point):
         s_pt = _point_intensity(vpls, is_point, scene)
@@ -175,18 +175,14 @@ def _probe_rows() -> list[tuple[int, float, float, float, float]]:
 
 
 _PROBES = _probe_rows()
-#: Most (VPL, probe) lanes per launch of the emission probes (a spectrum of 12 bytes each).
-PROBE_LANES = 1 << 22
 
 
-def _emission_scales(vpls: VPLs, c0: int, c1: int) -> dict[str, np.ndarray]:
-    """:func:`vpl_emission_scales` without the POINT VPLs' intensities, for the VPLs c0 .. c1 - 1.
+def _emission_scales(vpls: VPLs, c0: int, n: int) -> dict[str, np.ndarray]:
+    """:func:`vpl_emission_scales` without the POINT VPLs' intensities, for the n VPLs from c0.
 
-    Every probe of every VPL is one lane of a single BSDF call (one virtual call in the kernel
-    instead of one per probe, so the kernel compiles in a fraction of the time); a lane's direction
-    is its probe's family evaluated with the probe's constants, in the same arithmetic as a call per
-    probe would use."""
-    n = c1 - c0
+    Every probe of every VPL is one lane of a single BSDF call (:mod:`lightslice_mi.core.probes`);
+    a lane's direction is its probe's family evaluated with the probe's constants, in the same
+    arithmetic as a call per probe would use."""
     P = len(_PROBES)
     rows = np.array(_PROBES, dtype=np.float64)
     fam_t = mi.UInt32(rows[:, 0].astype(np.uint32))
@@ -202,10 +198,7 @@ def _emission_scales(vpls: VPLs, c0: int, c1: int) -> dict[str, np.ndarray]:
                       | mi.has_flag(flags, mi.BSDFFlags.GlossyTransmission))
     dr.eval(trans)
 
-    lane = dr.arange(mi.UInt32, P * n)
-    width = dr.opaque(mi.UInt32, n)
-    k = lane // width
-    i = lane - k * width
+    k, i = probe_lanes(P, n)
     fam = dr.gather(mi.UInt32, fam_t, k)
     ca, cb, cc, cd = (dr.gather(mi.Float, t, k) for t in c_t)
     si_l = dr.gather(mi.SurfaceInteraction3f, si, i)
@@ -227,11 +220,7 @@ def _emission_scales(vpls: VPLs, c0: int, c1: int) -> dict[str, np.ndarray]:
     cos_lobe = dr.select(fam == HEMISPHERE, dr.dot(w, mirror), dr.select(fam == RING, cc, -1.0))
     dr.eval(val, cos_lobe)
 
-    def probe(p: int) -> tuple[mi.Spectrum, mi.Float]:
-        at = dr.arange(mi.UInt32, n) + dr.opaque(mi.UInt32, p * n)
-        return dr.gather(mi.Spectrum, val, at), dr.gather(mi.Float, cos_lobe, at)
-
-    probes = [probe(p) for p in range(P)]
+    probes = list(zip(probe_rows(mi.Spectrum, val, P, n), probe_rows(mi.Float, cos_lobe, P, n), strict=True))
     one = mi.Spectrum(1.0) + dr.zeros(mi.Spectrum, n)
     zero = dr.zeros(mi.Spectrum, n)
     wi = si.wi

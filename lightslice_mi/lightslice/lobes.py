@@ -53,6 +53,7 @@ import numpy as np
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.probes import probe_lanes, probe_launches, probe_rows
 from lightslice_mi.core.rng import Stream, numpy_rng, pair_uniform
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import count_into, stream_key, uniform32
@@ -129,8 +130,6 @@ def mirror(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
     return mi.Vector3f(-si.wi.x, -si.wi.y, si.wi.z)
 
 
-#: Most (gather point, direction) lanes per launch of :func:`probe_lobe` (4 bytes each).
-PROBE_LANES = 1 << 22
 #: Directions of :func:`probe_lobe`'s lanes: the mirror direction, the normal, and on a ring.
 MIRROR_DIR, NORMAL_DIR, RING_DIR = 0, 1, 2
 
@@ -145,9 +144,7 @@ def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | 
     that they stay above the surface), ``peak`` is f(r_i) and ``smooth`` the smooth (diffuse)
     level: the least of f at the normal and at ``SMOOTH_ANGLE`` from r_i along t1.
 
-    Every (point, direction) pair is a lane of one BSDF call, so the kernel holds one virtual call
-    instead of one per direction and compiles in a fraction of the time; the points go in launches
-    of at most ``PROBE_LANES`` lanes."""
+    Every (point, direction) pair is a lane of one BSDF call (:mod:`lightslice_mi.core.probes`)."""
     rows = [(MIRROR_DIR, 0, 1.0, 0.0), (NORMAL_DIR, 0, 1.0, 0.0)]
     for a in (SMOOTH_ANGLE, *angles):
         ca, sa = np.cos(a), np.sin(a)
@@ -159,13 +156,9 @@ def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | 
     ca_t, sa_t = mi.Float(table[:, 2].astype(np.float32)), mi.Float(table[:, 3].astype(np.float32))
     n = dr.width(bsdf) if idx is None else dr.width(idx)
     out = [dr.zeros(mi.Float, n) for _ in range(len(angles) + 2)]
-    chunk = max(1, PROBE_LANES // P)
-    for c0 in range(0, n, chunk):
-        w = min(chunk, n - c0)
-        lane = dr.arange(mi.UInt32, P * w)
-        width = dr.opaque(mi.UInt32, w)
-        k = lane // width
-        item = lane - k * width + dr.opaque(mi.UInt32, c0)
+    for c0, w in probe_launches(n, P):
+        k, j = probe_lanes(P, w)
+        item = j + dr.opaque(mi.UInt32, c0)
         src = item if idx is None else dr.gather(mi.UInt32, idx, item)
         si_l = dr.gather(mi.SurfaceInteraction3f, si, src)
         bsdf_l = dr.gather(mi.BSDFPtr, bsdf, src)
@@ -182,8 +175,7 @@ def probe_lobe(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, active: mi.Bool | 
         f = luminance(bsdf_l.eval(ctx, si_l, d, act))
         dr.eval(f)
 
-        base = dr.arange(mi.UInt32, w)
-        at = [dr.gather(mi.Float, f, base + dr.opaque(mi.UInt32, p * w)) for p in range(P)]
+        at = probe_rows(mi.Float, f, P, w)
         peak, f_up, s1, s2 = at[:4]
         vals = [dr.minimum(f_up, dr.minimum(s1, s2)), peak]
         for q in range(len(angles)):
