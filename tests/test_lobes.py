@@ -281,6 +281,17 @@ def test_lobes_lower_glossy_error():
     assert errs[True] <= 0.05 and errs[True] < errs[False], errs
 
 
+def test_same_seed_same_image():
+    """Bit for bit: the cone, VPL-cone and near-field sums add each gather point's pairs in a fixed
+    order, and the splat adds in lane order (float atomics from two threads would not)."""
+    scene = load(STAIRCASE, 128, 72, 2)
+    props = {"type": "lightslice", "num_vpls": 20000}
+    a, integ = render(scene, props, seed=3)
+    assert integ.last_result.lobes.cones.count > 0 and integ.last_stats.times["near_field"] > 0
+    b, _ = render(scene, props, seed=3)
+    assert np.array_equal(a, b), f"{int(np.sum(a != b))} channel values differ"
+
+
 def test_near_full_budget_glossy_is_close_to_reference():
     # One column short of n on a glossy scene: the cone sums, the masked R and the glossy gather
     # points' K resampled choices (their slots and 1/K weights) together stay unbiased and beat the

@@ -253,12 +253,28 @@ def _trace(scene: mi.Scene, ray: mi.RayDifferential3f, weight: mi.Spectrum, pos:
 
 
 def splat(film: mi.Film, gp: GatherPoints, value: mi.Spectrum) -> mi.TensorXf:
-    """The film's image of per-gather-point values, through its own reconstruction filter."""
+    """The film's image of per-gather-point values, through its own reconstruction filter.
+
+    The block's float additions run on one thread: Mitsuba splats with atomic adds, and a pixel that
+    gather points on both threads reach (a filter wider than a pixel, or a pixel's samples split
+    between the threads' blocks) would get them in either order, so the same seed would give images
+    that differ in their last bits. (Dr.Jit splits every launch between the threads, whatever its
+    block size.)
+    """
     block = film.create_block()
     block.set_coalesce(block.coalesce() and gp.spp >= 4)
     alpha = dr.select(gp.valid | (dr.max(gp.emission) > 0), 1.0, 0.0)
-    ADIntegrator._splat_to_block(block, film, gp.pos, value=value, weight=1.0, alpha=alpha, aovs=[],
-                                 wavelengths=gp.wavelengths)
+    dr.eval(value, alpha)
+    dr.sync_thread()
+    threads = dr.thread_count()
+    dr.set_thread_count(1)
+    try:
+        ADIntegrator._splat_to_block(block, film, gp.pos, value=value, weight=1.0, alpha=alpha, aovs=[],
+                                     wavelengths=gp.wavelengths)
+        dr.eval(block.tensor())
+        dr.sync_thread()
+    finally:
+        dr.set_thread_count(threads)
     film.put_block(block)
     image = film.develop()
     dr.eval(image)

@@ -80,6 +80,33 @@ class ElementStats:
         self.by_stage[stage] = (e + elements, s + seconds)
 
 
+def add_rows(out: mi.Spectrum, value: mi.Spectrum, i: mi.UInt32) -> None:
+    """out[i] += value, for lanes listed row by row (each row's lanes consecutive), in a fixed order.
+
+    A scatter of float additions is not deterministic: a row whose lanes fall into two of the
+    kernel's thread blocks is added to by two threads in either order, and the image changes in its
+    last bits from run to run. Here one lane per run of equal i sums its values in lane order, and
+    the runs' sums go to distinct rows.
+    """
+    n = dr.width(i)
+    if n == 0:
+        return
+    dr.eval(value, i)
+    lane = dr.arange(mi.UInt32, n)
+    first = (lane == 0) | (dr.gather(mi.UInt32, i, dr.maximum(lane, 1) - 1) != i)
+    start = dr.compress(first)
+    runs = dr.width(start)
+    nxt = dr.arange(mi.UInt32, runs) + 1
+    end = dr.select(nxt < runs, dr.gather(mi.UInt32, start, nxt, nxt < runs), dr.opaque(mi.UInt32, n))
+
+    def body(k, acc):
+        return k + 1, acc + dr.gather(mi.Spectrum, value, k)
+
+    _, acc = dr.while_loop((mi.UInt32(start), dr.zeros(mi.Spectrum, runs)), lambda k, _: k < end, body)
+    dr.scatter_reduce(dr.ReduceOp.Add, out, acc, dr.gather(mi.UInt32, i, start))
+    dr.eval(out)
+
+
 def _side_normal(si: mi.SurfaceInteraction3f) -> mi.Vector3f:
     """Shading normal flipped to the side w_i lies on (what a two-sided Lambertian lobe faces)."""
     side = dr.select(mi.Frame3f.cos_theta(si.wi) >= 0, 1.0, -1.0)

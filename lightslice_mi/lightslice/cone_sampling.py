@@ -42,7 +42,7 @@ import numpy as np
 
 from lightslice_mi.backend.jit import set_llvm_block_size
 from lightslice_mi.core.color import luminance
-from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.kernel import TransportMatrix, add_rows
 from lightslice_mi.core.rng import Stream
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import stream_key, uniform32
@@ -317,6 +317,5 @@ def _sample_launch(A: TransportMatrix, proxy_for: ProxyFor, cand: mi.UInt32, gid
                            salt, thin)
     dr.eval(j, weight)
     value = A.element(ii, j, weight > 0.0) * weight
-    dr.scatter_reduce(dr.ReduceOp.Add, out, dr.select(dr.isfinite(value), value, 0.0), ii)
-    dr.eval(out)
+    add_rows(out, dr.select(dr.isfinite(value), value, 0.0), ii)
     return len(lane)

@@ -52,7 +52,7 @@ import numpy as np
 
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
-from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.kernel import TransportMatrix, add_rows
 from lightslice_mi.core.probes import probe_lanes, probe_launches, probe_rows
 from lightslice_mi.core.rng import Stream, numpy_rng, pair_uniform
 from lightslice_mi.core.vpl import VPLKind
@@ -743,8 +743,7 @@ def cone_sums(A: TransportMatrix, cones: LobeCones, slice_id: np.ndarray, start:
             value *= dr.gather(mi.Float, weight, g)
         if inner is not None:
             value *= dr.select(in_cone(A, inner, i, j), 1.0, dr.opaque(mi.Float, 1.0 / ring))
-        dr.scatter_reduce(dr.ReduceOp.Add, out, value, i)
-        dr.eval(out)
+        add_rows(out, value, i)
         pairs += dr.width(i)
     dr.sync_thread()
     A.stats.add(stage, pairs, time.perf_counter() - t0)

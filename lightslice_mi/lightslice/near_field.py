@@ -32,7 +32,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.kernel import TransportMatrix, add_rows
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.lobes import cone_pairs, mask_rows, point_groups
 
@@ -190,8 +190,7 @@ def near_sums(A: TransportMatrix, near: NearField, slice_id: np.ndarray, num_sli
     t0 = time.perf_counter()
     for _, _, gids, local, start, cand in near_lists(A, near, group_id, len(group_slice)):
         for _, i, j in cone_pairs(A, None, gids, local[gids], start, cand, pred):
-            dr.scatter_reduce(dr.ReduceOp.Add, out, A.element(i, j), i)
-            dr.eval(out)
+            add_rows(out, A.element(i, j), i)
             pairs += dr.width(i)
     dr.sync_thread()
     A.stats.add(stage, pairs, time.perf_counter() - t0)
