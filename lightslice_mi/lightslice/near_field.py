@@ -34,7 +34,7 @@ import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix, add_rows
 from lightslice_mi.core.vpl import VPLKind
-from lightslice_mi.lightslice.lobes import cone_pairs, mask_rows, point_groups
+from lightslice_mi.lightslice.lobes import cone_pairs, decode_lanes, lane_chunks, mask_rows, point_groups
 
 #: Default of ``near_field``: the radius rho of every gather point's exact near field, in units of
 #: the clamp distance d_min (0: no near field). A VPL just outside it gives at most 1/16 of the
@@ -86,7 +86,7 @@ class _Grid:
         order = np.argsort(key, kind="stable")
         self.ids, self.keys = ids[order], key[order]
         # in cell order, one array per axis: a cell's VPLs are contiguous
-        self.y_axis = [np.ascontiguousarray(y[self.ids, k]) for k in range(3)]
+        self.y_axis = [mi.Float64(np.ascontiguousarray(y[self.ids, k])) for k in range(3)]
 
     def _key(self, cell: np.ndarray) -> np.ndarray:
         c = cell - self.lo
@@ -137,19 +137,35 @@ class _Grid:
         own, key = own[keep_cell], key[keep_cell]
         a = np.searchsorted(self.keys, key, side="left")
         n = np.searchsorted(self.keys, key, side="right") - a
-        idx = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n) + np.repeat(a, n)
-        # the VPLs' distance to the owner's box, one axis at a time (1-D gathers are the cheap ones)
-        d2 = np.zeros(len(idx))
-        for ax in range(3):
-            y = self.y_axis[ax][idx]
-            below, above = np.repeat(box_lo[own, ax], n) - y, y - np.repeat(box_hi[own, ax], n)
-            g = np.maximum(np.maximum(below, above), 0.0)
-            d2 += g * g
-        keep = d2 <= reach2
-        own_c = np.repeat(own, n)[keep]
+        off = np.concatenate([[0], np.cumsum(n)])
+        a_d, off_d, own_d = (mi.UInt32(v.astype(np.uint32)) for v in (a, off[:-1], own))
+        lo_d = [mi.Float64(np.ascontiguousarray(box_lo[:, ax])) for ax in range(3)]
+        hi_d = [mi.Float64(np.ascontiguousarray(box_hi[:, ax])) for ax in range(3)]
+        # Expanded on the device: a lane per entry of the cells' ranges, kept where the VPL is within
+        # reach of the owner's box (float64, one axis at a time, as the radius test's margin assumes).
+        idx_parts, own_parts = [], []
+        for l0, width in lane_chunks(int(off[-1])):
+            seg = decode_lanes(off, l0, width)
+            idx = dr.gather(mi.UInt32, a_d, seg) + dr.arange(mi.UInt32, width) + dr.opaque(mi.UInt32, l0) \
+                - dr.gather(mi.UInt32, off_d, seg)
+            o = dr.gather(mi.UInt32, own_d, seg)
+            d2 = mi.Float64(0.0)
+            for ax in range(3):
+                y = dr.gather(mi.Float64, self.y_axis[ax], idx)
+                below = dr.gather(mi.Float64, lo_d[ax], o) - y
+                above = y - dr.gather(mi.Float64, hi_d[ax], o)
+                g = dr.maximum(dr.maximum(below, above), 0.0)
+                d2 = d2 + g * g
+            kept = dr.compress(d2 <= dr.opaque(mi.Float64, reach2))
+            idx, o = dr.gather(mi.UInt32, idx, kept), dr.gather(mi.UInt32, o, kept)
+            dr.eval(idx, o)
+            idx_parts.append(idx.numpy().astype(np.int64))
+            own_parts.append(np.array(o.numpy()))
+        idx = np.concatenate(idx_parts) if idx_parts else np.zeros(0, np.int64)
+        own_c = np.concatenate(own_parts) if own_parts else np.zeros(0, np.uint32)
         start = np.zeros(count + 1, np.int64)
         start[1:] = np.cumsum(np.bincount(own_c, minlength=count))
-        return start, self.ids[idx[keep]].astype(np.uint32)
+        return start, self.ids[idx].astype(np.uint32)
 
 
 def near_lists(A: TransportMatrix, near: NearField, group_id: np.ndarray, count: int
