@@ -97,13 +97,16 @@ def add_rows(out: mi.Spectrum, value: mi.Spectrum, i: mi.UInt32) -> None:
     start = dr.compress(first)
     runs = dr.width(start)
     nxt = dr.arange(mi.UInt32, runs) + 1
-    end = dr.select(nxt < runs, dr.gather(mi.UInt32, start, nxt, nxt < runs), dr.opaque(mi.UInt32, n))
+    inside = nxt < dr.opaque(mi.UInt32, runs)  # opaque: one kernel whatever the count
+    end = dr.select(inside, dr.gather(mi.UInt32, start, nxt, inside), dr.opaque(mi.UInt32, n))
 
     def body(k, acc):
         return k + 1, acc + dr.gather(mi.Spectrum, value, k)
 
     _, acc = dr.while_loop((mi.UInt32(start), dr.zeros(mi.Spectrum, runs)), lambda k, _: k < end, body)
-    dr.scatter_reduce(dr.ReduceOp.Add, out, acc, dr.gather(mi.UInt32, i, start))
+    # Direct mode: the rows are distinct, and the default mode for small targets writes the target's
+    # size into the kernel (one kernel per frame size)
+    dr.scatter_reduce(dr.ReduceOp.Add, out, acc, dr.gather(mi.UInt32, i, start), mode=dr.ReduceMode.Direct)
     dr.eval(out)
 
 
