@@ -257,7 +257,8 @@ def test_no_lobes_on_lambertian(cbox_path):
 
 def test_lobes_lower_glossy_error():
     """Where gather points have a lobe cone (staircase2's polished floor), the exact cone sums cut
-    LightSlice's error against the brute force by more than half, and the whole image is no worse."""
+    LightSlice's error against the brute force by more than half, and the whole image is no worse;
+    a second render of the same seed is the same image."""
     scene = load(STAIRCASE, 128, 72, 2)
     ref, _ = render(scene, {"type": "vpl", "num_vpls": 20000}, seed=0)
     errs, floor = {}, {}
@@ -270,6 +271,12 @@ def test_lobes_lower_glossy_error():
         assert abs(metrics.mean_radiance_ratio(img, ref) - 1) < 0.05
         err = metrics.relative_error_map(img, ref)
         if lobes:  # gather point i is sample i mod spp of pixel i // spp
+            # same seed, same image bit for bit: the cone, VPL-cone and near-field sums add each
+            # gather point's pairs in a fixed order, and the splat adds in lane order (float
+            # atomics from two threads would not)
+            assert integ.last_stats.times["near_field"] > 0
+            again, _ = render(scene, {"type": "lightslice", "num_vpls": 20000, "lobes": lobes}, seed=0)
+            assert np.array_equal(img, again), f"{int(np.sum(img != again))} channel values differ"
             cos = np.asarray(integ.last_result.lobes.cones.cos).reshape(-1, 2)
             mask = (cos < 1.5).any(axis=1).reshape(err.shape)
             assert abs(img[mask].mean() / ref[mask].mean() - 1) < 0.03
@@ -279,17 +286,6 @@ def test_lobes_lower_glossy_error():
     on_floor = {k: float(v[mask].mean()) for k, v in floor.items()}
     assert on_floor[True] < 0.5 * on_floor[False], on_floor
     assert errs[True] <= 0.05 and errs[True] < errs[False], errs
-
-
-def test_same_seed_same_image():
-    """Bit for bit: the cone, VPL-cone and near-field sums add each gather point's pairs in a fixed
-    order, and the splat adds in lane order (float atomics from two threads would not)."""
-    scene = load(STAIRCASE, 128, 72, 2)
-    props = {"type": "lightslice", "num_vpls": 20000}
-    a, integ = render(scene, props, seed=3)
-    assert integ.last_result.lobes.cones.count > 0 and integ.last_stats.times["near_field"] > 0
-    b, _ = render(scene, props, seed=3)
-    assert np.array_equal(a, b), f"{int(np.sum(a != b))} channel values differ"
 
 
 def test_near_full_budget_glossy_is_close_to_reference():
