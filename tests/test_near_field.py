@@ -48,8 +48,7 @@ def test_near_lists_hold_every_near_vpl():
     group_id, group_slice = point_groups(slice_id < (1 << 30), slice_id)
     seen = 0
     for _, _, gids, local, start, cand in near_lists(A, near, group_id, len(group_slice)):
-        for i in gids:
-            g = local[i]
+        for i, g in zip(gids, local, strict=True):
             listed = set(cand[start[g]:start[g + 1]].tolist())
             need = set(np.nonzero(truth[i])[0].tolist())
             assert need <= listed, (i, len(need - listed))

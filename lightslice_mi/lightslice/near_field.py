@@ -32,9 +32,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.kernel import TransportMatrix, add_rows
+from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.vpl import VPLKind
-from lightslice_mi.lightslice.lobes import cone_pairs, decode_lanes, lane_chunks, mask_rows, point_groups
+from lightslice_mi.lightslice.lobes import decode_lanes, lane_chunks, mask_rows, point_groups
 
 #: Default of ``near_field``: the radius rho of every gather point's exact near field, in units of
 #: the clamp distance d_min (0: no near field). A VPL just outside it gives at most 1/16 of the
@@ -72,6 +72,28 @@ def near_field(A: TransportMatrix, factor: float) -> NearField | None:
     return NearField(float(factor * A.d_min))
 
 
+def _distinct_cells(owner: np.ndarray, keys: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct (owner, cell key) pairs, in owner then key order, of the points' ``keys`` (one row of
+    cells per point, -1 for none; ``owner`` sorted): each owner's cells sorted in a row of their own,
+    a much shorter sort than one over all pairs."""
+    n = len(owner)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    first = np.searchsorted(owner, np.arange(count))
+    rank = np.arange(n) - first[owner]
+    width = keys.shape[1]
+    sentinel = np.iinfo(np.int64).max
+    rows = np.full((count, (int(rank.max()) + 1) * width), sentinel, np.int64)
+    cols = rank[:, None] * width + np.arange(width)
+    rows[owner[:, None], cols] = np.where(keys >= 0, keys, sentinel)
+    rows.sort(axis=1)
+    new = np.ones(rows.shape, bool)
+    new[:, 1:] = rows[:, 1:] != rows[:, :-1]
+    new &= rows != sentinel
+    own, col = np.nonzero(new)
+    return own.astype(np.int64), rows[own, col]
+
+
 class _Grid:
     """The positional VPLs in cells of side ``radius``, sorted by cell key."""
 
@@ -87,6 +109,7 @@ class _Grid:
         self.ids, self.keys = ids[order], key[order]
         # in cell order, one array per axis: a cell's VPLs are contiguous
         self.y_axis = [mi.Float64(np.ascontiguousarray(y[self.ids, k])) for k in range(3)]
+        self.ids_d = mi.UInt32(self.ids.astype(np.uint32))
 
     def _key(self, cell: np.ndarray) -> np.ndarray:
         c = cell - self.lo
@@ -99,9 +122,11 @@ class _Grid:
 
     def lists(self, x: np.ndarray, owner: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
         """CSR over ``count`` owners: the VPLs closer than the cell side to the bounding box of an
-        owner's points ``x`` (``owner`` of each), a superset of those closer than it to one of them.
-        They come from the cells within one side of each point (at most 27 per point, whatever the
-        owner's extent), less the cells farther than that from the owner's box."""
+        owner's points ``x`` (``owner`` of each, listed owner by owner), a superset of those closer
+        than it to one of them. They come from the cells within one side of each point (at most 27 per
+        point, whatever the owner's extent), less the cells farther than that from the owner's box."""
+        if np.any(np.diff(owner) < 0):
+            raise ValueError("near-field lists: points must be listed owner by owner")
         h = self.h
         lo = np.floor((x - h) / h).astype(np.int64)
         hi = np.floor((x + h) / h).astype(np.int64)
@@ -113,22 +138,14 @@ class _Grid:
         part = (c - self.lo[:, None]) * stride[:, None]
         key = part[:, 0, :, None, None] + part[:, 1, None, :, None] + part[:, 2, None, None, :]
         valid = ok[:, 0, :, None, None] & ok[:, 1, None, :, None] & ok[:, 2, None, None, :]
-        own = np.broadcast_to(owner[:, None, None, None], key.shape)[valid]
-        key = key[valid]
-        cells = int(self.dims.prod())
-        if cells * max(count, 1) < (1 << 62):
-            both = np.unique(own * cells + key)
-            own, key = both // cells, both % cells
-        else:
-            order = np.lexsort((key, own))
-            own, key = own[order], key[order]
-            first = np.ones(len(key), bool)
-            first[1:] = (own[1:] != own[:-1]) | (key[1:] != key[:-1])
-            own, key = own[first], key[first]
+        own, key = _distinct_cells(owner, np.where(valid, key, -1).reshape(len(x), 27), count)
+        first_pt = np.searchsorted(owner, np.arange(count))
+        has_pt = first_pt < np.searchsorted(owner, np.arange(count), side="right")
         box_lo = np.full((count, 3), np.inf)
         box_hi = np.full((count, 3), -np.inf)
-        np.minimum.at(box_lo, owner, x)
-        np.maximum.at(box_hi, owner, x)
+        if len(x):
+            box_lo[has_pt] = np.minimum.reduceat(x, first_pt[has_pt], axis=0)
+            box_hi[has_pt] = np.maximum.reduceat(x, first_pt[has_pt], axis=0)
         # float32 positions: a margin keeps the list a superset of the kernel's test
         reach2 = (h * (1 + 1e-4) + 1e-6) ** 2
         c_lo = self._cell_lo(key)
@@ -143,7 +160,7 @@ class _Grid:
         hi_d = [mi.Float64(np.ascontiguousarray(box_hi[:, ax])) for ax in range(3)]
         # Expanded on the device: a lane per entry of the cells' ranges, kept where the VPL is within
         # reach of the owner's box (float64, one axis at a time, as the radius test's margin assumes).
-        idx_parts, own_parts = [], []
+        parts, counts = [], dr.zeros(mi.UInt32, count)
         for l0, width in lane_chunks(int(off[-1])):
             seg = decode_lanes(off, l0, width)
             idx = dr.gather(mi.UInt32, a_d, seg) + dr.arange(mi.UInt32, width) + dr.opaque(mi.UInt32, l0) \
@@ -157,23 +174,23 @@ class _Grid:
                 g = dr.maximum(dr.maximum(below, above), 0.0)
                 d2 = d2 + g * g
             kept = dr.compress(d2 <= dr.opaque(mi.Float64, reach2))
-            idx, o = dr.gather(mi.UInt32, idx, kept), dr.gather(mi.UInt32, o, kept)
-            dr.eval(idx, o)
-            idx_parts.append(idx.numpy().astype(np.int64))
-            own_parts.append(np.array(o.numpy()))
-        idx = np.concatenate(idx_parts) if idx_parts else np.zeros(0, np.int64)
-        own_c = np.concatenate(own_parts) if own_parts else np.zeros(0, np.uint32)
+            j = dr.gather(mi.UInt32, self.ids_d, dr.gather(mi.UInt32, idx, kept))
+            # integers add in any order; Local mode keeps the target size out of the kernel
+            dr.scatter_reduce(dr.ReduceOp.Add, counts, 1, dr.gather(mi.UInt32, o, kept),
+                              mode=dr.ReduceMode.Local)
+            dr.eval(j, counts)
+            parts.append(np.array(j.numpy()))
         start = np.zeros(count + 1, np.int64)
-        start[1:] = np.cumsum(np.bincount(own_c, minlength=count))
-        return start, self.ids[idx].astype(np.uint32)
+        start[1:] = np.cumsum(counts.numpy())
+        return start, np.concatenate(parts) if parts else np.zeros(0, np.uint32)
 
 
 def near_lists(A: TransportMatrix, near: NearField, group_id: np.ndarray, count: int
                ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Batches ``(b0, b1, gids, local, start, cand)`` of at most ``GROUP_BATCH`` groups: the groups
-    b0 .. b1 - 1 of :func:`~lightslice_mi.lightslice.lobes.point_groups`, their gather points, each
-    gather point's group within the batch (b1 - b0 outside it) and the CSR of every group's VPLs
-    that may lie in one of its members' N_i."""
+    b0 .. b1 - 1 of :func:`~lightslice_mi.lightslice.lobes.point_groups`, their gather points ``gids``
+    group by group (index order within a group), each one's group within the batch (``local``) and
+    the CSR of every group's VPLs that may lie in one of its members' N_i."""
     if count == 0:
         return
     grid = _Grid(A, near.radius)
@@ -185,29 +202,50 @@ def near_lists(A: TransportMatrix, near: NearField, group_id: np.ndarray, count:
     for b0 in range(0, count, GROUP_BATCH):
         b1 = min(count, b0 + GROUP_BATCH)
         gids = members[first[b0]:first[b1]]
-        start, cand = grid.lists(x[gids], group_id[gids] - b0, b1 - b0)
-        gids = np.sort(gids)
-        local = np.full(len(group_id), b1 - b0, np.int64)
-        local[gids] = group_id[gids] - b0
+        local = group_id[gids] - b0
+        start, cand = grid.lists(x[gids], local, b1 - b0)
         yield b0, b1, gids, local, start, cand
 
 
 def near_sums(A: TransportMatrix, near: NearField, slice_id: np.ndarray, num_slices: int, out: mi.Spectrum,
               leave: PairPred | None = None, stage: str = "near_field") -> int:
     """Add sum_{j in N_i} A(i, j) to ``out[i]`` for every gather point of a slice, except the pairs
-    ``leave(i, j)`` (those of the lobe cones); returns the pair count (the shadow rays)."""
+    ``leave(i, j)`` (those of the lobe cones); returns the pair count (the shadow rays).
+
+    One lane per gather point loops over its group's list, its row gathered once and its sum kept in
+    a register (added in list order, so the result does not depend on thread timing). A group's
+    members are consecutive lanes: at each step a SIMD packet tests one VPL from nearby points."""
     group_id, group_slice = point_groups(slice_id < num_slices, slice_id)
-
-    def pred(i: mi.UInt32, j: mi.UInt32) -> mi.Bool:
-        hit = near.holds(A, i, j)
-        return hit & ~leave(i, j, hit) if leave is not None else hit
-
     pairs = 0
     t0 = time.perf_counter()
     for _, _, gids, local, start, cand in near_lists(A, near, group_id, len(group_slice)):
-        for _, i, j in cone_pairs(A, None, gids, local[gids], start, cand, pred):
-            add_rows(out, A.element(i, j), i)
-            pairs += dr.width(i)
+        if len(cand) == 0:
+            continue
+        i = mi.UInt32(gids.astype(np.uint32))
+        g = mi.UInt32(local.astype(np.uint32))
+        start_d, cand_d = mi.UInt32(start.astype(np.uint32)), mi.UInt32(cand)
+        row = A.row(i)
+        x = row.it.p
+
+        def body(k, acc, hits, i=i, row=row, x=x, cand_d=cand_d):
+            j = dr.gather(mi.UInt32, cand_d, k)
+            y = dr.gather(mi.Point3f, A.vpls.p, j)
+            is_dir = dr.gather(mi.UInt32, A.vpls.kind, j) == VPLKind.DIRECTIONAL
+            hit = row.active & near.holds_at(x, y, is_dir)
+            if leave is not None:
+                hit &= ~leave(i, j, hit)
+            value, _ = A.element_at(row, j, hit)
+            return k + 1, acc + value, hits + dr.select(hit, mi.UInt32(1), mi.UInt32(0))
+
+        k1 = dr.gather(mi.UInt32, start_d, g + 1)
+        state = (dr.gather(mi.UInt32, start_d, g), dr.zeros(mi.Spectrum, len(gids)),
+                 dr.zeros(mi.UInt32, len(gids)))
+        _, acc, hits = dr.while_loop(state, lambda k, *_, k1=k1: k < k1, body)
+        # each gather point is one lane of one batch: distinct rows, one addition each
+        dr.scatter_reduce(dr.ReduceOp.Add, out, acc, i, mode=dr.ReduceMode.Direct)
+        total = dr.sum(mi.UInt64(hits), mode="evaluated")
+        dr.eval(out, total)
+        pairs += int(total[0])
     dr.sync_thread()
     A.stats.add(stage, pairs, time.perf_counter() - t0)
     return pairs
