@@ -412,13 +412,15 @@ def filter_lists(A: TransportMatrix, group_slice: np.ndarray, start: np.ndarray,
     (kept, flagged), a kept and flagged candidate is stored as j | ``THIN_BIT``."""
     count = len(group_slice)
     g_start = np.zeros(count + 1, np.int64)
-    hits_g, hits_j = [], []
+    hits_j, counts = [], dr.zeros(mi.UInt32, count)
     for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep):
-        hits_g.append(np.asarray(g, np.int64))
-        hits_j.append(np.asarray(j, np.uint32))
-    if not hits_g:
+        # integers add in any order; Local mode keeps the target size out of the kernel
+        dr.scatter_reduce(dr.ReduceOp.Add, counts, 1, g, mode=dr.ReduceMode.Local)
+        dr.eval(counts)
+        hits_j.append(np.array(j.numpy()))
+    if not hits_j:
         return g_start, np.zeros(0, np.uint32)
-    g_start[1:] = np.cumsum(np.bincount(np.concatenate(hits_g), minlength=count))
+    g_start[1:] = np.cumsum(counts.numpy())
     return g_start, np.concatenate(hits_j)
 
 
