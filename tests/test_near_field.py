@@ -3,6 +3,8 @@ hold every near VPL, the sums are the exact near pairs, and the split estimate s
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -11,7 +13,7 @@ from conftest import load, render
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.lobes import glossy_without_cone, point_groups
-from lightslice_mi.lightslice.near_field import mask_near, near_field, near_lists, near_sums
+from lightslice_mi.lightslice.near_field import _Grid, mask_near, near_field, near_lists, near_sums
 from lightslice_mi.lightslice.pipeline import (
     Reduced,
     cluster_columns,
@@ -54,6 +56,17 @@ def test_near_lists_hold_every_near_vpl():
             assert need <= listed, (i, len(need - listed))
             seen += 1
     assert seen == int(np.sum(slice_id < (1 << 30)))
+
+
+def test_near_lists_of_points_whose_cells_hold_no_vpl_in_reach():
+    # one VPL in cell (0, 0, 0) of side 1: the first point's cells include it but the VPL is 1.8 away
+    A = SimpleNamespace(vpls=SimpleNamespace(p=mi.Point3f([0.9], [0.5], [0.5]),
+                                             kind=mi.UInt32([int(VPLKind.INDIRECT)])))
+    grid = _Grid(A, 1.0)
+    start, cand = grid.lists(np.array([[-0.9, 0.5, 0.5]]), np.zeros(1, np.int64), 1)
+    assert start.tolist() == [0, 0] and len(cand) == 0
+    start, cand = grid.lists(np.array([[-0.9, 0.5, 0.5], [0.2, 0.5, 0.5]]), np.arange(2), 2)
+    assert start.tolist() == [0, 0, 1] and cand.tolist() == [0]
 
 
 def test_near_sums_are_the_exact_near_pairs():

@@ -174,6 +174,8 @@ class _Grid:
                 g = dr.maximum(dr.maximum(below, above), 0.0)
                 d2 = d2 + g * g
             kept = dr.compress(d2 <= dr.opaque(mi.Float64, reach2))
+            if dr.width(kept) == 0:
+                continue
             j = dr.gather(mi.UInt32, self.ids_d, dr.gather(mi.UInt32, idx, kept))
             # integers add in any order; Local mode keeps the target size out of the kernel
             dr.scatter_reduce(dr.ReduceOp.Add, counts, 1, dr.gather(mi.UInt32, o, kept),
