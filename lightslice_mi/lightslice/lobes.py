@@ -414,8 +414,7 @@ def filter_lists(A: TransportMatrix, group_slice: np.ndarray, start: np.ndarray,
     g_start = np.zeros(count + 1, np.int64)
     hits_j, counts = [], dr.zeros(mi.UInt32, count)
     for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep):
-        # integers add in any order; Local mode keeps the target size out of the kernel
-        dr.scatter_reduce(dr.ReduceOp.Add, counts, 1, g, mode=dr.ReduceMode.Local)
+        count_into(counts, g)
         dr.eval(counts)
         hits_j.append(np.array(j.numpy()))
     if not hits_j:

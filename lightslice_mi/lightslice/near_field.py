@@ -34,6 +34,7 @@ import numpy as np
 
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.core.vpl import VPLKind
+from lightslice_mi.lightslice.arrays import count_into
 from lightslice_mi.lightslice.lobes import decode_lanes, lane_chunks, mask_rows, point_groups
 
 #: Default of ``near_field``: the radius rho of every gather point's exact near field, in units of
@@ -72,18 +73,17 @@ def near_field(A: TransportMatrix, factor: float) -> NearField | None:
     return NearField(float(factor * A.d_min))
 
 
-def _distinct_cells(owner: np.ndarray, keys: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+def _distinct_cells(owner: np.ndarray, first: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The distinct (owner, cell key) pairs, in owner then key order, of the points' ``keys`` (one row of
-    cells per point, -1 for none; ``owner`` sorted): each owner's cells sorted in a row of their own,
-    a much shorter sort than one over all pairs."""
+    cells per point, -1 for none; ``owner`` sorted, owner k's points from ``first[k]`` on): each
+    owner's cells sorted in a row of their own, a much shorter sort than one over all pairs."""
     n = len(owner)
     if n == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    first = np.searchsorted(owner, np.arange(count))
     rank = np.arange(n) - first[owner]
     width = keys.shape[1]
     sentinel = np.iinfo(np.int64).max
-    rows = np.full((count, (int(rank.max()) + 1) * width), sentinel, np.int64)
+    rows = np.full((len(first) - 1, (int(rank.max()) + 1) * width), sentinel, np.int64)
     cols = rank[:, None] * width + np.arange(width)
     rows[owner[:, None], cols] = np.where(keys >= 0, keys, sentinel)
     rows.sort(axis=1)
@@ -138,14 +138,13 @@ class _Grid:
         part = (c - self.lo[:, None]) * stride[:, None]
         key = part[:, 0, :, None, None] + part[:, 1, None, :, None] + part[:, 2, None, None, :]
         valid = ok[:, 0, :, None, None] & ok[:, 1, None, :, None] & ok[:, 2, None, None, :]
-        own, key = _distinct_cells(owner, np.where(valid, key, -1).reshape(len(x), 27), count)
-        first_pt = np.searchsorted(owner, np.arange(count))
-        has_pt = first_pt < np.searchsorted(owner, np.arange(count), side="right")
+        first = np.searchsorted(owner, np.arange(count + 1))
+        own, key = _distinct_cells(owner, first, np.where(valid, key, -1).reshape(len(x), 27))
+        has_pt = first[1:] > first[:-1]
         box_lo = np.full((count, 3), np.inf)
         box_hi = np.full((count, 3), -np.inf)
-        if len(x):
-            box_lo[has_pt] = np.minimum.reduceat(x, first_pt[has_pt], axis=0)
-            box_hi[has_pt] = np.maximum.reduceat(x, first_pt[has_pt], axis=0)
+        box_lo[has_pt] = np.minimum.reduceat(x, first[:-1][has_pt], axis=0)
+        box_hi[has_pt] = np.maximum.reduceat(x, first[:-1][has_pt], axis=0)
         # float32 positions: a margin keeps the list a superset of the kernel's test
         reach2 = (h * (1 + 1e-4) + 1e-6) ** 2
         c_lo = self._cell_lo(key)
@@ -173,15 +172,12 @@ class _Grid:
                 above = y - dr.gather(mi.Float64, hi_d[ax], o)
                 g = dr.maximum(dr.maximum(below, above), 0.0)
                 d2 = d2 + g * g
-            kept = dr.compress(d2 <= dr.opaque(mi.Float64, reach2))
-            if dr.width(kept) == 0:
-                continue
-            j = dr.gather(mi.UInt32, self.ids_d, dr.gather(mi.UInt32, idx, kept))
-            # integers add in any order; Local mode keeps the target size out of the kernel
-            dr.scatter_reduce(dr.ReduceOp.Add, counts, 1, dr.gather(mi.UInt32, o, kept),
-                              mode=dr.ReduceMode.Local)
-            dr.eval(j, counts)
-            parts.append(np.array(j.numpy()))
+            within = d2 <= dr.opaque(mi.Float64, reach2)
+            count_into(counts, o, within)  # evaluated with the compress below
+            kept = dr.compress(within)
+            if dr.width(kept):
+                j = dr.gather(mi.UInt32, self.ids_d, dr.gather(mi.UInt32, idx, kept))
+                parts.append(np.array(j.numpy()))
         start = np.zeros(count + 1, np.int64)
         start[1:] = np.cumsum(counts.numpy())
         return start, np.concatenate(parts) if parts else np.zeros(0, np.uint32)
