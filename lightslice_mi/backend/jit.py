@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import ctypes
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import drjit as dr
 
@@ -24,6 +26,22 @@ def set_llvm_block_size(size: int) -> int | None:
         return old
     except (OSError, AttributeError):
         return None
+
+
+#: Lanes per parallel task for kernels whose lanes loop for different lengths (lists per group or
+#: gather point): many small tasks, so that the two threads finish together.
+UNEVEN_LOOP_BLOCK = 1024
+
+
+@contextmanager
+def llvm_block_size(size: int) -> Iterator[None]:
+    """:func:`set_llvm_block_size` for the duration of a ``with`` block."""
+    old = set_llvm_block_size(size)
+    try:
+        yield
+    finally:
+        if old is not None:
+            set_llvm_block_size(old)
 
 
 def release_memory() -> None:

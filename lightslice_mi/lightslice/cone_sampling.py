@@ -40,7 +40,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.backend.jit import set_llvm_block_size
+from lightslice_mi.backend.jit import UNEVEN_LOOP_BLOCK, llvm_block_size
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.kernel import TransportMatrix, add_rows
 from lightslice_mi.core.rng import Stream
@@ -66,8 +66,6 @@ CHECKPOINT = 1 << CHECKPOINT_BITS
 #: Most cone gather points, and most checkpoints (12 bytes each), per launch of :func:`sample_cones`.
 STREAM_LANES = 1 << 16
 CHECKPOINT_BUDGET = 1 << 24
-#: Dr.Jit LLVM block size (lanes per parallel task) for the cone walks, whose lengths differ by lane.
-LOOP_BLOCK = 1024
 
 
 def lobe_factor(angles: tuple[float, ...], profile: list[mi.Float], smooth: mi.Float,
@@ -263,14 +261,10 @@ def sample_cones(A: TransportMatrix, proxy_for: ProxyFor, group: np.ndarray, g_s
     t0 = time.perf_counter()
     length = (g_start[grp + 1] - g_start[grp]).astype(np.int64)
     n_ck = np.maximum((length + CHECKPOINT - 1) >> CHECKPOINT_BITS, 1)
-    old_block = set_llvm_block_size(LOOP_BLOCK)  # the lanes' loops differ in length: many small tasks
-    try:
+    with llvm_block_size(UNEVEN_LOOP_BLOCK):  # the lanes' walks differ in length
         for b0, b1 in checkpoint_launches(n_ck):
             rays += _sample_launch(A, proxy_for, cand, gids[b0:b1], g_start[grp[b0:b1]],
                                    g_start[grp[b0:b1] + 1], n_ck[b0:b1], out, S, key, thin)
-    finally:
-        if old_block is not None:
-            set_llvm_block_size(old_block)
     dr.sync_thread()
     A.stats.add(stage, rays, time.perf_counter() - t0)
     return rays

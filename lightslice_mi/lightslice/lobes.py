@@ -43,13 +43,14 @@ norms), and a representative inside K_i contributes nothing. Both parts are unbi
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from lightslice_mi.backend.jit import UNEVEN_LOOP_BLOCK, llvm_block_size
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.gather import GatherPoints
 from lightslice_mi.core.kernel import TransportMatrix, add_rows
@@ -373,54 +374,118 @@ def group_candidates(A: TransportMatrix, bounds: tuple, group_slice: np.ndarray,
     lead_d = mi.UInt32(thin.lead.astype(np.uint32)) if thin is not None else None
     vp = A.vpls
 
-    def view(g: mi.UInt32, j: mi.UInt32):
-        c = dr.gather(mi.Point3f, c_d, g)
-        ax = dr.gather(mi.Vector3f, a_d, g)
-        rho_g = dr.gather(mi.Float, rho_d, g)
-        is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
-        d = dr.select(is_dir, dr.gather(mi.Vector3f, vp.n, j), dr.gather(mi.Point3f, vp.p, j) - c)
-        dist2 = dr.squared_norm(d)
-        s_sp = dr.select(is_dir, 0.0, dr.minimum(rho_g * rho_g / dr.maximum(dist2, 1e-30), 1.0))
-        return d, ax, dist2, s_sp, ~is_dir & (dist2 <= rho_g * rho_g)
+    def bound(g: mi.UInt32, lims: tuple) -> tuple[mi.Float, mi.Float, mi.Bool]:
+        return tuple(dr.gather(type(v), v, g) for v in lims)
 
-    def within(g: mi.UInt32, lims: tuple, d, ax, dist2, s_sp, close) -> mi.Bool:
+    def within(lims: tuple, d, ax, dist2, s_sp, close) -> mi.Bool:
         # angle(d, a) <= lim + asin(rho / |d|), compared as cosines: cos(lim + spread) by the sum rule
-        cos_d, sin_d, wide_d = lims
-        cl, sl = dr.gather(mi.Float, cos_d, g), dr.gather(mi.Float, sin_d, g)
+        cl, sl, wide = lims
         c_sp = dr.sqrt(1.0 - s_sp)  # cos of the spread; s_sp is its sin squared
-        wide = dr.gather(mi.Bool, wide_d, g) | (cl <= -c_sp)  # lim + spread >= pi
         inside = dr.dot(d, ax) >= (cl * c_sp - sl * dr.sqrt(s_sp)) * dr.sqrt(dist2)
-        return inside | wide | close
+        return inside | wide | (cl <= -c_sp) | close  # lim + spread >= pi
 
-    def may_hit(g: mi.UInt32, j: mi.UInt32) -> mi.Bool | tuple[mi.Bool, mi.Bool]:
-        v = view(g, j)
-        hit = within(g, outer, *v)
-        if thin is None:
-            return hit
-        core = within(g, inner, *v)
-        key = (mi.UInt64(dr.gather(mi.UInt32, lead_d, g)) << 32) | mi.UInt64(j)
-        coin = uniform32(key, thin.salt) * dr.opaque(mi.Float, thin.q) < 1.0
-        return hit & (coin | core), ~core
+    def keep_for(g: mi.UInt32) -> Keep:
+        c, ax = dr.gather(mi.Point3f, c_d, g), dr.gather(mi.Vector3f, a_d, g)
+        rho2 = dr.square(dr.gather(mi.Float, rho_d, g))
+        out_g = bound(g, outer)
+        if thin is not None:
+            in_g, lead = bound(g, inner), mi.UInt64(dr.gather(mi.UInt32, lead_d, g)) << 32
 
-    return filter_lists(A, group_slice, start, cand, may_hit)
+        def keep(j: mi.UInt32) -> mi.Bool | tuple[mi.Bool, mi.Bool]:
+            is_dir = dr.gather(mi.UInt32, vp.kind, j) == VPLKind.DIRECTIONAL
+            d = dr.select(is_dir, dr.gather(mi.Vector3f, vp.n, j), dr.gather(mi.Point3f, vp.p, j) - c)
+            dist2 = dr.squared_norm(d)
+            s_sp = dr.select(is_dir, 0.0, dr.minimum(rho2 / dr.maximum(dist2, 1e-30), 1.0))
+            v = (d, ax, dist2, s_sp, ~is_dir & (dist2 <= rho2))
+            hit = within(out_g, *v)
+            if thin is None:
+                return hit
+            core = within(in_g, *v)
+            coin = uniform32(lead | mi.UInt64(j), thin.salt) * dr.opaque(mi.Float, thin.q) < 1.0
+            return hit & (coin | core), ~core
+
+        return keep
+
+    return filter_lists(group_slice, start, cand, keep_for, flagged=thin is not None)
 
 
-def filter_lists(A: TransportMatrix, group_slice: np.ndarray, start: np.ndarray, cand: np.ndarray,
-                 keep) -> tuple[np.ndarray, np.ndarray]:
+#: A group's test of its slice's candidates j: kept, or (kept, flagged) (:func:`filter_lists`).
+Keep = Callable[[mi.UInt32], mi.Bool | tuple[mi.Bool, mi.Bool]]
+#: Groups g -> their :data:`Keep` (g's side gathered once, outside the loop over candidates).
+KeepFor = Callable[[mi.UInt32], Keep]
+#: Candidates per word of :func:`filter_lists`' bit masks: 2^WORD_SHIFT.
+WORD_SHIFT = 5
+WORD_BITS = 1 << WORD_SHIFT
+
+
+def filter_lists(group_slice: np.ndarray, start: np.ndarray, cand: np.ndarray, keep_for: KeepFor,
+                 flagged: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per group g, the candidates j of its slice ``group_slice[g]`` (the CSR ``start``, ``cand``)
-    with ``keep(g, j)``, as a CSR over the groups in the candidates' order; where ``keep`` returns
-    (kept, flagged), a kept and flagged candidate is stored as j | ``THIN_BIT``."""
+    that ``keep_for(g)(j)`` keeps, as a CSR over the groups in the candidates' order; where the test
+    returns (kept, flagged) (``flagged``), a kept and flagged candidate is stored as j | ``THIN_BIT``.
+
+    A lane per group walks its slice's list (g's side of the test gathered once; a slice's groups
+    are consecutive lanes, so a SIMD step reads one candidate) and writes the results as bit masks,
+    ``WORD_BITS`` candidates per word; a lane per word then writes its kept candidates at the
+    word's place in the prefix sum of the words' bit counts, so the lists keep the candidates' order.
+    """
     count = len(group_slice)
     g_start = np.zeros(count + 1, np.int64)
-    hits_j, counts = [], dr.zeros(mi.UInt32, count)
-    for g, _, j in cone_pairs(A, None, np.arange(count, dtype=np.int64), group_slice, start, cand, keep):
-        count_into(counts, g)
-        dr.eval(counts)
-        hits_j.append(np.array(j.numpy()))
-    if not hits_j:
+    first_np = start[group_slice].astype(np.int64)
+    length = start[group_slice + 1] - first_np
+    n_words = (length + WORD_BITS - 1) // WORD_BITS
+    w_end = np.cumsum(n_words)
+    total_words = int(w_end[-1]) if count else 0
+    if total_words == 0:
         return g_start, np.zeros(0, np.uint32)
-    g_start[1:] = np.cumsum(counts.numpy())
-    return g_start, np.concatenate(hits_j)
+    cand_d = mi.UInt32(cand)
+    g = dr.arange(mi.UInt32, count)
+    first = mi.UInt32(first_np.astype(np.uint32))
+    last = mi.UInt32((first_np + length).astype(np.uint32))
+    w_first = mi.UInt32((w_end - n_words).astype(np.uint32))
+    words, flags, base = (dr.zeros(mi.UInt32, total_words) for _ in range(3))
+    keep = keep_for(g)
+
+    def body(k, word, fword):
+        local = k - first
+        bit = local & (WORD_BITS - 1)
+        res = keep(dr.gather(mi.UInt32, cand_d, k))
+        hit, flag = res if flagged else (res, False)
+        word |= dr.select(hit, mi.UInt32(1) << bit, 0)
+        if flagged:
+            fword |= dr.select(hit & flag, mi.UInt32(1) << bit, 0)
+        full = (bit == WORD_BITS - 1) | (k + 1 == last)
+        pos = w_first + (local >> WORD_SHIFT)
+        dr.scatter(words, word, pos, full)
+        dr.scatter(base, k - bit, pos, full)
+        if flagged:
+            dr.scatter(flags, fword, pos, full)
+        return k + 1, dr.select(full, 0, word), dr.select(full, 0, fword)
+
+    with llvm_block_size(UNEVEN_LOOP_BLOCK):  # the lanes' lists differ in length
+        state = (mi.UInt32(first), dr.zeros(mi.UInt32, count), dr.zeros(mi.UInt32, count))
+        dr.while_loop(state, lambda k, *_: k < last, body)
+        dr.eval(words, base, flags if flagged else None)
+        bits = dr.popcnt(words)
+        csum = np.concatenate([[0], np.cumsum(bits.numpy(), dtype=np.int64)])
+        hits = int(csum[-1])
+        g_start[1:] = csum[w_end]
+        if hits == 0:
+            return g_start, np.zeros(0, np.uint32)
+        out = dr.zeros(mi.UInt32, hits)
+        at = mi.UInt32(csum[:-1].astype(np.uint32))
+
+        def write(word, o):
+            b = dr.tzcnt(word)
+            j = dr.gather(mi.UInt32, cand_d, base + b)
+            if flagged:
+                j = dr.select(((flags >> b) & 1) != 0, j | THIN_BIT, j)
+            dr.scatter(out, j, o)
+            return word & (word - 1), o + 1
+
+        dr.while_loop((mi.UInt32(words), at), lambda word, o: word != 0, write)
+        dr.eval(out)
+    return g_start, np.array(out.numpy())
 
 
 def vpl_group_candidates(A: TransportMatrix, vc: LobeCones, spheres: tuple, group_slice: np.ndarray,
@@ -437,16 +502,20 @@ def vpl_group_candidates(A: TransportMatrix, vc: LobeCones, spheres: tuple, grou
     rho_d = mi.Float((rho * (1 + 1e-5) + 1e-6).astype(np.float32))
     vp = A.vpls
 
-    def may_reach(g: mi.UInt32, j: mi.UInt32) -> mi.Bool:
-        rho_g = dr.gather(mi.Float, rho_d, g)
-        d = dr.gather(mi.Point3f, c_d, g) - dr.gather(mi.Point3f, vp.p, j)
-        dist = dr.norm(d)
-        cosang = dr.dot(d, dr.gather(mi.Vector3f, vc.axis, j)) / dr.maximum(dist, 1e-30)
-        theta = dr.acos(dr.clip(dr.gather(mi.Float, vc.cos, j), -1.0, 1.0))
-        spread = dr.asin(dr.clip(rho_g / dr.maximum(dist, 1e-30), 0.0, 1.0))
-        return (dr.acos(dr.clip(cosang, -1.0, 1.0)) <= theta + spread + 1e-3) | (dist <= rho_g)
+    def keep_for(g: mi.UInt32) -> Keep:
+        rho_g, c = dr.gather(mi.Float, rho_d, g), dr.gather(mi.Point3f, c_d, g)
 
-    return filter_lists(A, group_slice, start, cand, may_reach)
+        def may_reach(j: mi.UInt32) -> mi.Bool:
+            d = c - dr.gather(mi.Point3f, vp.p, j)
+            dist = dr.norm(d)
+            cosang = dr.dot(d, dr.gather(mi.Vector3f, vc.axis, j)) / dr.maximum(dist, 1e-30)
+            theta = dr.acos(dr.clip(dr.gather(mi.Float, vc.cos, j), -1.0, 1.0))
+            spread = dr.asin(dr.clip(rho_g / dr.maximum(dist, 1e-30), 0.0, 1.0))
+            return (dr.acos(dr.clip(cosang, -1.0, 1.0)) <= theta + spread + 1e-3) | (dist <= rho_g)
+
+        return may_reach
+
+    return filter_lists(group_slice, start, cand, keep_for)
 
 
 def vpl_cone_candidates(A: TransportMatrix, vc: LobeCones, slice_id: np.ndarray,
