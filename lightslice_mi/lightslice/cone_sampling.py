@@ -68,15 +68,23 @@ STREAM_LANES = 1 << 16
 CHECKPOINT_BUDGET = 1 << 24
 
 
-def lobe_factor(angles: tuple[float, ...], profile: list[mi.Float], smooth: mi.Float,
+def lobe_slopes(angles: tuple[float, ...], profile: list[mi.Float]) -> list[mi.Float]:
+    """The profile's slope on each segment between the rings ``angles`` (:func:`lobe_factor`)."""
+    return [(profile[k + 1] - profile[k]) * (1.0 / (angles[k + 1] - angles[k]))
+            for k in range(len(angles) - 1)]
+
+
+def lobe_factor(angles: tuple[float, ...], profile: list[mi.Float], slopes: list[mi.Float], smooth: mi.Float,
                 cos_a: mi.Float) -> mi.Float:
-    """F_i at angle acos(cos_a) from the lobe's axis: ``smooth`` plus the profile's excess, linear
-    between the probe's rings ``angles`` (the first is 0), floored at ``LOBE_FLOOR`` x the peak."""
-    delta = dr.acos(dr.clip(cos_a, -1.0, 1.0))
-    e = profile[-1]
-    for k in reversed(range(len(angles) - 1)):
-        t = dr.clip((delta - angles[k]) * (1.0 / (angles[k + 1] - angles[k])), 0.0, 1.0)
-        e = dr.select(delta < angles[k + 1], dr.lerp(profile[k], profile[k + 1], t), e)
+    """F_i at angle delta = acos(cos_a) from the lobe's axis: ``smooth`` plus the profile's excess,
+    linear between the probe's rings ``angles`` (the first is 0; ``slopes``: :func:`lobe_slopes`) and
+    constant past the last, floored at ``LOBE_FLOOR`` x the peak. delta is taken as the chord
+    2 sin(delta / 2), within 0.1 % of the angle out to the last ring: a proxy needs no more, and a
+    square root costs a fraction of an arc cosine in the cone walks' inner loops."""
+    delta = dr.sqrt(dr.maximum(2.0 - 2.0 * cos_a, 0.0))
+    e = profile[0]
+    for k, slope in enumerate(slopes):
+        e = dr.fma(slope, dr.clip(delta - angles[k], 0.0, angles[k + 1] - angles[k]), e)
     return dr.maximum(smooth + e, LOBE_FLOOR * (smooth + profile[0]))
 
 
@@ -95,6 +103,7 @@ def gp_proxy(A: TransportMatrix, cones: LobeCones, lum: mi.Float) -> ProxyFor:
         x, axis = dr.gather(mi.Point3f, A.gp.si.p, i), dr.gather(mi.Vector3f, cones.axis, i)
         cos_c = dr.gather(mi.Float, cones.cos, i)
         profile = [dr.gather(mi.Float, a, i) for a in cones.profile]
+        slopes = lobe_slopes(angles, profile)
         smooth = dr.gather(mi.Float, cones.smooth, i)
 
         def proxy(j: mi.UInt32) -> tuple[mi.Bool, mi.Float]:
@@ -104,7 +113,7 @@ def gp_proxy(A: TransportMatrix, cones: LobeCones, lum: mi.Float) -> ProxyFor:
             is_dir = kind == VPLKind.DIRECTIONAL
             w, dist2 = vpl_direction(x, p, nv, is_dir)
             cos_a = dr.dot(w, axis)
-            f = lobe_factor(angles, profile, smooth, cos_a)
+            f = lobe_factor(angles, profile, slopes, smooth, cos_a)
             geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, A.d_min2)))
             cos_l = -dr.dot(nv, w)
             cos_e = dr.select(kind == VPLKind.SURFACE, cos_l,
@@ -142,7 +151,8 @@ def vpl_proxy(A: TransportMatrix, vc: LobeCones, cones: LobeCones | None, lum: m
             if cones is not None:
                 hit &= ~(dr.dot(w, axis_i) >= cos_i)
             profile = [dr.gather(mi.Float, a, j) for a in vc.profile]
-            f = lobe_factor(angles, profile, dr.gather(mi.Float, vc.smooth, j), -dr.dot(w, axis))
+            f = lobe_factor(angles, profile, lobe_slopes(angles, profile), dr.gather(mi.Float, vc.smooth, j),
+                            -dr.dot(w, axis))
             geom = dr.rcp(dr.maximum(dist2, A.d_min2))
             return hit, dr.gather(mi.Float, lum, j) * f * geom * dr.maximum(dr.dot(n, w), COS_FLOOR)
 
