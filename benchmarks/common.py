@@ -105,6 +105,18 @@ def write_results(name: str, data: dict[str, Any], markdown: str) -> tuple[Path,
     return js, md
 
 
+def stage_rates(stats: dict[str, Any], times: dict[str, float]) -> dict[str, float]:
+    """Shadow rays per second of each stage that traces them: its rays (``kernel_by_stage`` of a
+    render's stats record) over the stage's wall time in ``times`` (everything the stage does, not
+    only its ray kernels), for comparison with the raw ``ray_test`` rate on the same scene."""
+    out = {}
+    for stage, k in stats.get("kernel_by_stage", {}).items():
+        secs = times.get(stage, 0.0)
+        if secs > 0 and k["elements"] > 0:
+            out[stage] = k["elements"] / secs
+    return out
+
+
 def md_table(rows: list[dict[str, Any]], columns: list[tuple[str, str]]) -> str:
     """A markdown table from dict rows; columns = [(key, header)]; floats get 3 significant digits."""
     def fmt(v: Any) -> str:

@@ -33,7 +33,7 @@ import mitsuba as mi
 import numpy as np
 
 import lightslice_mi  # noqa: F401  (libLLVM and variant)
-from benchmarks.common import RESULTS, md_table, shared_scenes, write_results
+from benchmarks.common import RESULTS, md_table, shared_scenes, stage_rates, write_results
 from benchmarks.scale import raw_rate
 from lightslice_mi.backend.jit import release_memory
 from lightslice_mi.core.color import luminance
@@ -170,8 +170,9 @@ def run_scene(rel: str, args, cache: dict) -> list[dict]:
         if rate is None:
             rate = raw_rate(rel, args.vpls)
         row.update(peak_rss_gib=peak, raw_rate=rate, raw_share=st["shadow_rays"] / rate / total,
-                   stage_rates={k: v / tm[k] for k, v in row["stage_rays"].items() if tm.get(k, 0) > 0})
+                   stage_rates=stage_rates(dict(st), tm))
         row["raw_rate_m"] = rate / 1e6
+        row["stage_raw_ratio"] = {k: v / rate for k, v in row["stage_rates"].items()}
         row["resampling_rate_m"] = row["stage_rates"].get("glossy_resampling", 0.0) / 1e6
         row["lobes_rate_m"] = row["stage_rates"].get("lobes", 0.0) / 1e6
         print(f"{rel} {name}: {total:.0f} s, error {100 * row['error']:.2f} % (glossy "

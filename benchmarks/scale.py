@@ -33,7 +33,7 @@ import lightslice_mi  # noqa: F401  (selects libLLVM before mitsuba loads drjit)
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.common import RESULTS, ROOT, md_table, shared_scenes, write_results  # noqa: E402
+from benchmarks.common import RESULTS, ROOT, md_table, shared_scenes, stage_rates, write_results  # noqa: E402
 from benchmarks.throughput import raw_ray_test  # noqa: E402
 from lightslice_mi.core.gather import sample_gather_points  # noqa: E402
 from lightslice_mi.core.kernel import TransportMatrix  # noqa: E402
@@ -125,6 +125,7 @@ def summarise(scene: str, size_name: str, size: dict, rec: dict, rate: float) ->
     m = rec["gather_points"]
     vpl_rate = ref.get("shadow_rays", 0) / ref["seconds"] if ref.get("seconds") else float("nan")
     own = rec["shadow_rays"]
+    rates = stage_rates(rec, t)
     return {**row, "seconds": t["total"], "wall_seconds": rec["wall_seconds"],
             "peak_rss_gib": rec["peak_rss_gib"],
             "memory_estimate_gib": rec.get("memory_estimate_gib"), "gather_points": m,
@@ -137,7 +138,10 @@ def summarise(scene: str, size_name: str, size: dict, rec: dict, rate: float) ->
             "error": ref.get("avg_rel_error"), "error_ci": ref.get("avg_rel_error_ci"),
             "l2": ref.get("l2_error"), "reference_pixels": ref.get("pixels"),
             "reference_seconds": ref.get("seconds"), "vpl_seconds_est": m * size["vpls"] / vpl_rate,
-            "times": t, "ground_truth": rec.get("ground_truth")}
+            "times": t, "ground_truth": rec.get("ground_truth"),
+            "stage_rays": {k: v["elements"] for k, v in rec.get("kernel_by_stage", {}).items()},
+            "stage_rates": rates,
+            "stage_raw_ratio": {k: v / rate for k, v in rates.items()} if rate > 0 else {}}
 
 
 def crop_columns(gt: dict | None) -> dict:
@@ -254,6 +258,8 @@ def main(argv: list[str] | None = None) -> None:
                           else "", "raw_rate_m": r.get("raw_rate", 0) / 1e6,
                           "rec_rate_m": r.get("reconstruction_rate", 0) / 1e6,
                           **crop_columns(r.get("ground_truth")),
+                          "raw_ratios": " / ".join(f"{r.get('stage_raw_ratio', {}).get(s, 0):.2f}" for s in
+                                                   ("reconstruction", "near_field", "lobes")),
                           "stage_times": " / ".join(f"{r['times'].get(s, 0):.0f}" for s in
                                                     ("vpl_importance", "slice_sampling", "refinement",
                                                      "reconstruction")) if "times" in r else ""}
@@ -267,7 +273,9 @@ def main(argv: list[str] | None = None) -> None:
                       "Error: average relative error against the exact VPL sums on the reference pixels "
                       "(95 % bootstrap interval). Stages: VPL importance / slice sampling / refinement / "
                       "reconstruction seconds. Tracing: the stages' kernel share of the time; raw: shadow "
-                      "rays at the raw `ray_test` rate over the time. vpl est.: the brute force's time at "
+                      "rays at the raw `ray_test` rate over the time; of raw: the shadow rays per second of "
+                      "the reconstruction / near field / lobe cones (their rays over the stage's time) over "
+                      "the raw rate. vpl est.: the brute force's time at "
                       "the rate of the exact sums.\n\n")
                 md += md_table(table, [("scene", "scene"), ("size", "size"), ("resolution", "pixels"),
                                        ("spp", "spp"), ("vpls", "VPLs"), ("seconds", "time (s)"),
@@ -276,6 +284,7 @@ def main(argv: list[str] | None = None) -> None:
                                        ("gp_per_slice", "gp/slice"), ("rays_per_pixel", "rays/pixel"),
                                        ("tracing_share", "tracing"), ("raw_share", "raw"),
                                        ("rec_rate_m", "recon. M el/s"), ("raw_rate_m", "raw M rays/s"),
+                                       ("raw_ratios", "of raw"),
                                        ("error_pct", "error %"), ("ci", "95 % interval"),
                                        ("reference_pixels", "ref. pixels"),
                                        ("vpl_seconds_est", "vpl est. (s)"),
