@@ -113,8 +113,13 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int, every: 
     integ.render(scene, seed=0, spp=spp)
     last, gp = integ.last_result, integ.last_gather
     A = TransportMatrix(scene, gp, integ.last_vpls, integ.clamp, integ.max_depth)
-    pairs, order = reconstruction_pairs(A, last.slices, last.clusters, last.glossy, last.resampling,
-                                        last.lobes)
+    pairs_for, leave_for, order = reconstruction_pairs(A, last.slices, last.clusters, last.glossy,
+                                                       last.resampling, last.lobes)
+
+    def pairs(i: mi.UInt32, k: mi.UInt32):
+        # the flat (row, slot) map for the bare rays (the lobes' and near field's pairs included)
+        return pairs_for(i, A.row(i))(k)
+
     c_max = last.clusters.c_max
     base = {"scene": rel, "resolution": f"{res[0]}x{res[1]}", "spp": spp, "vpls": A.n}
     out = []
@@ -133,7 +138,7 @@ def stage_rates(rel: str, res: tuple[int, int], spp: int, num_vpls: int, every: 
             if raw:
                 A.accumulate(c_max, pairs, order=rows, raw=raw)
             else:
-                A.accumulate_rows(c_max, pairs, rows)
+                A.accumulate_rows(c_max, pairs_for, rows, leave_for=leave_for)
 
         kinds = (False, True, "glass") if A.glass else (False, True)
         for raw in kinds:  # compile first, on a few rows

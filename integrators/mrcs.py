@@ -83,13 +83,18 @@ class MRCSIntegrator(ManyLightsIntegrator):
         c_max, s = clusters.c_max, clusters.num_reps
         rep_col, rep_w = clusters.rep_col, clusters.rep_weight
 
-        def pairs(i: mi.UInt32, k: mi.UInt32):
-            slot = k * dr.opaque(mi.UInt32, s) + i % dr.opaque(mi.UInt32, s)
-            w = dr.gather(mi.Float, rep_w, slot)
-            return dr.gather(mi.UInt32, rep_col, slot), w, w > 0
+        def pairs_for(i: mi.UInt32, row):
+            t = i % dr.opaque(mi.UInt32, s)
+
+            def pairs(k: mi.UInt32):
+                slot = k * dr.opaque(mi.UInt32, s) + t
+                w = dr.gather(mi.Float, rep_w, slot)
+                return dr.gather(mi.UInt32, rep_col, slot), w, w > 0
+
+            return pairs
 
         order = coherent_order(s, None, np.asarray(gp.valid))
-        estimate = A.accumulate_rows(c_max, pairs, order, stage="columns") if c_max > 0 \
+        estimate = A.accumulate_rows(c_max, pairs_for, order, stage="columns") if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
         times["columns"] = time.perf_counter() - t0
 

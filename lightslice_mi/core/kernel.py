@@ -58,6 +58,12 @@ MAX_GLASS_BOXES = 16
 GLASS_BOX_PAD = 1e-4
 
 PairFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]
+#: Rows i (with their :class:`Row`) -> their slot map k -> (j, w, active): what the map needs of
+#: the rows is gathered once per row, outside the loop over slots (:meth:`TransportMatrix.accumulate_rows`).
+RowPairs = Callable[[mi.UInt32, "Row"], Callable[[mi.UInt32], tuple[mi.UInt32, mi.Float, mi.Bool]]]
+#: Rows i (with their :class:`Row`) -> a test (j, shadow ray) -> whether the pair is left out, applied
+#: after the VPL's gathers and before any BSDF call or ray (:meth:`TransportMatrix.element_at`).
+LeaveFor = Callable[[mi.UInt32, "Row"], Callable[[mi.UInt32, "ShadowRay"], mi.Bool]]
 #: (row, slot) -> (weighted value, mask): a stage's own evaluation of its slots (see ``accumulate``).
 EvalFn = Callable[[mi.UInt32, mi.UInt32], tuple[mi.Spectrum, mi.Bool]]
 
@@ -309,9 +315,11 @@ class TransportMatrix:
         return self.element_at(self.row(i, active), j, True, visibility)[0]
 
     def element_at(self, row: Row, j: mi.UInt32, active: mi.Bool | bool = True,
-                   visibility: bool = True) -> tuple[mi.Spectrum, ShadowRay]:
+                   visibility: bool = True, leave=None) -> tuple[mi.Spectrum, ShadowRay]:
         """A(i, j) for the gather points of ``row`` (:meth:`row`) and columns j, and the shadow ray
-        V(i, j) needs (traced here unless ``visibility=False``: :meth:`visible` traces it later)."""
+        V(i, j) needs (traced here unless ``visibility=False``: :meth:`visible` traces it later).
+        ``leave(j, ray)`` (a :data:`LeaveFor`'s test) drops pairs from the VPL's position and
+        direction, before the BSDF calls and the ray."""
         vp = self.vpls
         active = row.active & active
         it = row.it
@@ -320,13 +328,15 @@ class TransportMatrix:
         nv = dr.gather(mi.Vector3f, vp.n, j, active)
         intensity = dr.gather(mi.Spectrum, vp.intensity, j, active)
         v_depth = dr.gather(mi.UInt32, vp.depth, j, active)
-        active &= (v_depth + row.depth + 2) <= self.max_depth
 
         is_dir = kind == VPLKind.DIRECTIONAL
         d = p - it.p
         dist2 = dr.squared_norm(d)
         w = dr.select(is_dir, nv, d * dr.rsqrt(dr.maximum(dist2, 1e-30)))
         geom = dr.select(is_dir, 1.0, dr.rcp(dr.maximum(dist2, self.d_min2)))
+        if leave is not None:
+            active &= ~leave(j, ShadowRay(p, w, is_dir, active))
+        active &= (v_depth + row.depth + 2) <= self.max_depth
 
         # Emission of the VPL towards the gather point (direction -w).
         cos_l = -dr.dot(nv, w)
@@ -558,11 +568,14 @@ class TransportMatrix:
         self.stats.add(stage, requested, time.perf_counter() - t0)
         return out
 
-    def accumulate_rows(self, cols_per_row: int, pairs: PairFn, order: mi.UInt32 | None = None,
-                        stage: str = "elements", out: mi.Spectrum | None = None) -> mi.Spectrum:
+    def accumulate_rows(self, cols_per_row: int, pairs_for: RowPairs, order: mi.UInt32 | None = None,
+                        stage: str = "elements", out: mi.Spectrum | None = None,
+                        leave_for: LeaveFor | None = None) -> mi.Spectrum:
         """:meth:`accumulate` with the slots in a loop inside the kernel: one lane per row of ``order``
-        (default: every row) and run of its slots, so the row's data (:meth:`row`) is gathered once
-        for all its columns and its sum stays in a register (no per-element buffer).
+        (default: every row) and run of its slots, so the row's data (:meth:`row`, and what
+        ``pairs_for`` and ``leave_for`` need of it) is gathered once for all its columns and its sum
+        stays in a register (no per-element buffer). A pair that ``leave_for``'s test leaves out
+        costs no BSDF call or ray and is not counted.
 
         Consecutive lanes are consecutive rows at the same slot, so where rows share their k-th
         column (a slice's gather points of one sample, :func:`coherent_order`; every row in a brute
@@ -588,11 +601,20 @@ class TransportMatrix:
             k0 = run * dr.opaque(mi.UInt32, per_run)
             k1 = dr.minimum(k0 + dr.opaque(mi.UInt32, per_run), dr.opaque(mi.UInt32, cols_per_row))
             row = self.row(i)
+            slots = pairs_for(i, row)
+            leave = leave_for(i, row) if leave_for is not None else None
 
-            def body(k, acc, hits, i=i, row=row):
-                j, w, ok = pairs(i, k)
-                value, _ = self.element_at(row, j, ok)
-                return k + 1, acc + value * w, hits + dr.select(ok, mi.UInt32(1), mi.UInt32(0))
+            def body(k, acc, hits, row=row, slots=slots, leave=leave):
+                j, w, ok = slots(k)
+                kept = [ok]
+
+                def left(j, ray):  # the pairs left out are not counted
+                    out = leave(j, ray)
+                    kept[0] = ok & ~out
+                    return out
+
+                value, _ = self.element_at(row, j, ok, leave=left if leave is not None else None)
+                return k + 1, acc + value * w, hits + dr.select(kept[0], mi.UInt32(1), mi.UInt32(0))
 
             width = cur * runs
             state = (mi.UInt32(k0), dr.zeros(mi.Spectrum, width), dr.zeros(mi.UInt32, width))
@@ -649,10 +671,10 @@ class TransportMatrix:
         """Exact I(i) = sum_j A(i, j) for all rows (the reference)."""
         n = self.n
 
-        def pairs(i, k):
-            return k, mi.Float(1.0), k < n
+        def pairs_for(i, row):
+            return lambda k: (k, mi.Float(1.0), k < n)
 
-        return self.accumulate_rows(n, pairs, stage=stage)
+        return self.accumulate_rows(n, pairs_for, stage=stage)
 
     def rows_tensor(self, row_idx: mi.UInt32, stage: str = "rows", mono: bool = False) -> mi.TensorXf:
         """Full rows A(row_idx, :) as a device tensor of shape (r, n, C): C = 3 (RGB), or 1 (a mono

@@ -21,7 +21,7 @@ import mitsuba as mi
 import numpy as np
 
 from lightslice_mi.backend.jit import release_memory
-from lightslice_mi.core.kernel import PairFn, TransportMatrix, coherent_order
+from lightslice_mi.core.kernel import LeaveFor, Row, RowPairs, ShadowRay, TransportMatrix, coherent_order
 from lightslice_mi.core.stats import timed
 from lightslice_mi.lightslice.clustering import column_norms, initial_clusters
 from lightslice_mi.lightslice.cone_sampling import LOBE_SAMPLES, VPL_LOBE_SAMPLES
@@ -35,6 +35,7 @@ from lightslice_mi.lightslice.lobes import (
     grouped_vpl_cone_sums,
     in_cone,
     in_vpl_cone,
+    inside_vpl_cone,
     lobe_cones,
     mask_rows,
     only_vpl_cone,
@@ -53,6 +54,7 @@ from lightslice_mi.lightslice.resampling import (
     Resampling,
     candidates_for,
     cluster_spreads,
+    gp_lobe,
     resample,
     shares_compact,
 )
@@ -249,9 +251,10 @@ def refine_slices(R: mi.TensorXf, slices: Slices, initial: GlobalClusters, colum
 def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
                          res: Resampling, lobes: LobeSplit | None,
                          near: NearField | None = None,
-                         spread: ClusterSpread | None = None) -> tuple[PairFn, mi.UInt32]:
-    """Step 5's (gather point, slot) -> (representative, weight, mask) map and its row order
-    (:func:`~lightslice_mi.core.kernel.coherent_order` by slice and sample).
+                         spread: ClusterSpread | None = None) -> tuple[RowPairs, LeaveFor, mi.UInt32]:
+    """Step 5's (gather point, slot) -> (representative, weight, mask) map, the pairs it leaves to
+    the lobe cones and the near field, and its row order (:func:`~lightslice_mi.core.kernel.coherent_order`
+    by slice and sample), for :meth:`~lightslice_mi.core.kernel.TransportMatrix.accumulate_rows`.
 
     Gather point i (sample t = i mod s) of slice S uses the t-th representative of each of S's
     clusters; the glossy gather points ``glossy`` are left to step 5b where ``res`` is active,
@@ -263,42 +266,61 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
     slice_id = slices.slice_id
     rep_col, rep_w = clusters.rep_col, clusters.rep_weight
     cones = lobes.cones if lobes is not None else None
-    in_vc = lobes.in_vpl_cone(A) if lobes is not None else None
+    vc = lobes.vpl_cones if lobes is not None else None
     own = res.active and len(glossy) > 0
     fused = own and shares_compact(res, spread)
     if own:
         resampled = dr.zeros(mi.Bool, gp.m)
         dr.scatter(resampled, True, mi.UInt32(glossy.astype(np.uint32)))
 
-    def pairs(i: mi.UInt32, kk: mi.UInt32):
+    def pairs_for(i: mi.UInt32, row: Row):
         sl = dr.gather(mi.UInt32, slice_id, i)
-        ok = sl != INVALID_SLICE
+        ok_i = sl != INVALID_SLICE
         if own:
-            r = dr.gather(mi.Bool, resampled, i, ok)
+            r = dr.gather(mi.Bool, resampled, i, ok_i)
             if fused:
-                x = dr.gather(mi.Point3f, gp.si.p, i, ok & r)
-                cid = sl * dr.opaque(mi.UInt32, c_max) + kk
-                ok &= ~r | (candidates_for(spread, x, i, cid, res.M, res.compact, ok & r) == 1)
+                x, lobe = row.it.p, gp_lobe(spread, i, ok_i & r)
             else:
-                ok &= ~r
+                ok_i &= ~r
+        base = sl * dr.opaque(mi.UInt32, c_max)
         t = i % dr.opaque(mi.UInt32, s)
-        slot = (sl * dr.opaque(mi.UInt32, c_max) + kk) * dr.opaque(mi.UInt32, S) + t
-        w = dr.gather(mi.Float, rep_w, slot, ok)
-        j = dr.gather(mi.UInt32, rep_col, slot, ok)
+
+        def pairs(kk: mi.UInt32):
+            ok = ok_i
+            if fused:
+                m = candidates_for(spread, x, i, base + kk, res.M, res.compact, ok & r, lobe)
+                ok &= ~r | (m == 1)
+            slot = (base + kk) * dr.opaque(mi.UInt32, S) + t
+            w = dr.gather(mi.Float, rep_w, slot, ok)
+            j = dr.gather(mi.UInt32, rep_col, slot, ok)
+            return j, w, ok & (w > 0)
+
+        return pairs
+
+    def leave_for(i: mi.UInt32, row: Row):
         if cones is not None:
-            # the lobe part sum_{j in K_i} A(i, j) is summed (or sampled) below
-            ok &= ~in_cone(A, cones, i, j, ok)
-        if in_vc is not None:
-            ok &= ~in_vc(i, j, ok)
-        if near is not None:
-            ok &= ~near.holds(A, i, j, ok)  # summed exactly by the near field (stage 4c)
-        return j, w, ok & (w > 0)
+            axis, cos_c = dr.gather(mi.Vector3f, cones.axis, i, row.active), dr.gather(mi.Float, cones.cos, i,
+                                                                                         row.active)
+
+        def leave(j: mi.UInt32, ray: ShadowRay) -> mi.Bool:
+            out = mi.Bool(False)
+            if cones is not None:
+                # the lobe part sum_{j in K_i} A(i, j) is summed (or sampled) below: :func:`in_cone`
+                out |= dr.dot(ray.w, axis) >= cos_c
+            if vc is not None:  # likewise the pairs in VPL cones: :func:`in_vpl_cone`
+                out |= inside_vpl_cone(row.it.p - ray.p, dr.gather(mi.Vector3f, vc.axis, j, ray.active),
+                                       dr.gather(mi.Float, vc.cos, j, ray.active))
+            if near is not None:  # summed exactly by the near field (stage 4c)
+                out |= near.holds_at(row.it.p, ray.p, ray.is_dir)
+            return out
+
+        return leave
 
     sl_np = np.asarray(slice_id)
     keep = sl_np != INVALID_SLICE
     if own and not fused:
         keep[glossy] = False
-    return pairs, coherent_order(s, sl_np, keep)
+    return pairs_for, leave_for, coherent_order(s, sl_np, keep)
 
 
 def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, glossy: np.ndarray,
@@ -320,9 +342,10 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
     if res.active and c_max > 0:
         with timed(times, "glossy_resampling"):
             spread = cluster_spreads(A, glossy, rep_col, rep_w, c_max, s, res)
-    pairs, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes, near, spread)
+    pairs_for, leave_for, order = reconstruction_pairs(A, slices, clusters, glossy, res, lobes, near, spread)
     with timed(times, "reconstruction"):
-        estimate = A.accumulate_rows(c_max, pairs, order, stage="reconstruction") if c_max > 0 \
+        estimate = A.accumulate_rows(c_max, pairs_for, order, stage="reconstruction",
+                                     leave_for=leave_for) if c_max > 0 \
             else dr.zeros(mi.Spectrum, gp.m)
     lobe_pairs = 0
     if cones is not None:

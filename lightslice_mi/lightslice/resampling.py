@@ -227,14 +227,15 @@ def lobe_widths(gp: GatherPoints, gids: np.ndarray, axes: bool = False):
 
 
 def candidates_for(spread: ClusterSpread, x: mi.Point3f, i: mi.UInt32, cid: mi.UInt32, M: int,
-                   compact: float, active: mi.Bool) -> mi.UInt32:
+                   compact: float, active: mi.Bool,
+                   lobe: tuple[mi.Float, mi.Vector3f] | None = None) -> mi.UInt32:
     """M for gather points ``i`` at ``x`` in clusters ``cid``: 1 where the cluster is more compact
-    than ``compact`` seen from x (module docstring), else M."""
+    than ``compact`` seen from x (module docstring), else M. ``lobe``: the gather points'
+    :func:`gp_lobe`, where the caller has gathered it already."""
     mode = dr.gather(mi.UInt32, spread.mode, cid, active)
     center = dr.gather(mi.Vector3f, spread.center, cid, active)
     radius = dr.gather(mi.Float, spread.radius, cid, active)
-    width = dr.gather(mi.Float, spread.width, i, active)
-    axis = dr.gather(mi.Vector3f, spread.axis, i, active)
+    width, axis = gp_lobe(spread, i, active) if lobe is None else lobe
     dv = center - mi.Vector3f(x)
     dist = dr.norm(dv)
     positional = mode == 1
@@ -243,6 +244,12 @@ def candidates_for(spread: ClusterSpread, x: mi.Point3f, i: mi.UInt32, cid: mi.U
     theta = dr.safe_acos(dr.dot(direction, axis))
     small = active & (mode != 0) & (rho < dr.opaque(mi.Float, compact) * dr.maximum(width, theta))
     return dr.select(small, mi.UInt32(1), mi.UInt32(M))
+
+
+def gp_lobe(spread: ClusterSpread, i: mi.UInt32, active: mi.Bool | bool = True
+            ) -> tuple[mi.Float, mi.Vector3f]:
+    """Gather points i's lobe width theta_x and mirror direction r_x, as :func:`candidates_for` uses them."""
+    return dr.gather(mi.Float, spread.width, i, active), dr.gather(mi.Vector3f, spread.axis, i, active)
 
 
 def candidate_slot(base: mi.UInt32, spp: int, M: int, q: mi.UInt32, c) -> mi.UInt32:
