@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from lightslice_mi.backend.jit import set_llvm_block_size
+from lightslice_mi.backend.jit import llvm_block_size
 from lightslice_mi.core.color import luminance
 from lightslice_mi.core.kernel import TransportMatrix
 from lightslice_mi.lightcuts.bounds import Receivers, node_bound
@@ -41,6 +41,9 @@ HEAP_CAPACITY = 8192
 BATCH = 1 << 16
 #: Kernel stage name of the cut search.
 STAGE = "cuts"
+#: Dr.Jit LLVM block size of the cut search: hundreds of loop iterations per lane (see
+#: :func:`~lightslice_mi.backend.jit.set_llvm_block_size`).
+CUT_BLOCK = 512
 
 
 @dataclass(frozen=True)
@@ -68,8 +71,7 @@ def lightcuts(A: TransportMatrix, T: DrLightTree, error: float, max_cut: int,
     idx = dr.compress(A.gp.valid)
     m_valid = dr.width(idx)
     total_rays = total_cut = largest = 0
-    old_block = set_llvm_block_size(512)
-    try:
+    with llvm_block_size(CUT_BLOCK):
         for b0 in range(0, m_valid, BATCH):
             cur = min(BATCH, m_valid - b0)
             i = dr.gather(mi.UInt32, idx, dr.arange(mi.UInt32, cur) + dr.opaque(mi.UInt32, b0))
@@ -85,9 +87,6 @@ def lightcuts(A: TransportMatrix, T: DrLightTree, error: float, max_cut: int,
             largest = max(largest, int(dr.max(cut)[0]) if dr.width(cut) else 0)
             if progress is not None:
                 progress(STAGE, (b0 + cur) / max(m_valid, 1))
-    finally:
-        if old_block is not None:
-            set_llvm_block_size(old_block)
     dr.sync_thread()
     secs = time.perf_counter() - t0
     A.stats.add(STAGE, total_rays, secs)
