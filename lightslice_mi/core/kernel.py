@@ -360,6 +360,22 @@ class TransportMatrix:
             active &= dr.any(v > 0.0)
         return dr.select(active, value, 0.0), ray
 
+    def element_kept(self, row: Row, j: mi.UInt32, active: mi.Bool,
+                     leave=None) -> tuple[mi.Spectrum, mi.Bool]:
+        """:meth:`element_at` with a ``leave`` test (a :data:`LeaveFor`'s), and the mask of the
+        pairs of ``active`` it did not leave out (the pairs a stage counts as its own)."""
+        if leave is None:
+            return self.element_at(row, j, active)[0], active
+        kept = [active]
+
+        def left(j: mi.UInt32, ray: ShadowRay) -> mi.Bool:
+            out = leave(j, ray)
+            kept[0] = active & ~out
+            return out
+
+        value, _ = self.element_at(row, j, active, leave=left)
+        return value, kept[0]
+
     def visibility(self, row: Row, ray: ShadowRay) -> mi.Spectrum:
         """V(i, j) of a shadow ray of :meth:`element_at` (0 where the ray is inactive)."""
         if not self.glass:
@@ -606,15 +622,8 @@ class TransportMatrix:
 
             def body(k, acc, hits, row=row, slots=slots, leave=leave):
                 j, w, ok = slots(k)
-                kept = [ok]
-
-                def left(j, ray):  # the pairs left out are not counted
-                    out = leave(j, ray)
-                    kept[0] = ok & ~out
-                    return out
-
-                value, _ = self.element_at(row, j, ok, leave=left if leave is not None else None)
-                return k + 1, acc + value * w, hits + dr.select(kept[0], mi.UInt32(1), mi.UInt32(0))
+                value, kept = self.element_kept(row, j, ok, leave)
+                return k + 1, acc + value * w, hits + dr.select(kept, mi.UInt32(1), mi.UInt32(0))
 
             width = cur * runs
             state = (mi.UInt32(k0), dr.zeros(mi.Spectrum, width), dr.zeros(mi.UInt32, width))

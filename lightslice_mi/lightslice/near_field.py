@@ -25,14 +25,14 @@ that list (:func:`near_lists`, :func:`near_sums`).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from lightslice_mi.core.kernel import TransportMatrix
+from lightslice_mi.core.kernel import LeaveFor, TransportMatrix
 from lightslice_mi.core.vpl import VPLKind
 from lightslice_mi.lightslice.arrays import count_into
 from lightslice_mi.lightslice.lobes import decode_lanes, lane_chunks, mask_rows, point_groups
@@ -43,9 +43,6 @@ from lightslice_mi.lightslice.lobes import decode_lanes, lane_chunks, mask_rows,
 NEAR_FIELD = 4.0
 #: Groups whose near lists are built and summed at once (their lists are held together).
 GROUP_BATCH = 1 << 12
-#: Pair predicate (i, j, active) -> Bool.
-PairPred = Callable[..., mi.Bool]
-
 
 @dataclass(frozen=True)
 class NearField:
@@ -206,9 +203,10 @@ def near_lists(A: TransportMatrix, near: NearField, group_id: np.ndarray, count:
 
 
 def near_sums(A: TransportMatrix, near: NearField, slice_id: np.ndarray, num_slices: int, out: mi.Spectrum,
-              leave: PairPred | None = None, stage: str = "near_field") -> int:
+              leave_for: LeaveFor | None = None, stage: str = "near_field") -> int:
     """Add sum_{j in N_i} A(i, j) to ``out[i]`` for every gather point of a slice, except the pairs
-    ``leave(i, j)`` (those of the lobe cones); returns the pair count (the shadow rays).
+    that ``leave_for``'s test leaves out (those of the lobe cones, tested on the element's own
+    gathers); returns the pair count (the shadow rays).
 
     One lane per gather point loops over its group's list, its row gathered once and its sum kept in
     a register (added in list order, so the result does not depend on thread timing). A group's
@@ -224,16 +222,14 @@ def near_sums(A: TransportMatrix, near: NearField, slice_id: np.ndarray, num_sli
         start_d, cand_d = mi.UInt32(start.astype(np.uint32)), mi.UInt32(cand)
         row = A.row(i)
         x = row.it.p
+        leave = leave_for(i, row) if leave_for is not None else None
 
-        def body(k, acc, hits, i=i, row=row, x=x, cand_d=cand_d):
+        def body(k, acc, hits, row=row, x=x, cand_d=cand_d, leave=leave):
             j = dr.gather(mi.UInt32, cand_d, k)
             y = dr.gather(mi.Point3f, A.vpls.p, j)
             is_dir = dr.gather(mi.UInt32, A.vpls.kind, j) == VPLKind.DIRECTIONAL
-            hit = row.active & near.holds_at(x, y, is_dir)
-            if leave is not None:
-                hit &= ~leave(i, j, hit)
-            value, _ = A.element_at(row, j, hit)
-            return k + 1, acc + value, hits + dr.select(hit, mi.UInt32(1), mi.UInt32(0))
+            value, kept = A.element_kept(row, j, row.active & near.holds_at(x, y, is_dir), leave)
+            return k + 1, acc + value, hits + dr.select(kept, mi.UInt32(1), mi.UInt32(0))
 
         k1 = dr.gather(mi.UInt32, start_d, g + 1)
         state = (dr.gather(mi.UInt32, start_d, g), dr.zeros(mi.Spectrum, len(gids)),

@@ -33,7 +33,6 @@ from lightslice_mi.lightslice.lobes import (
     glossy_without_cone,
     grouped_cone_sums,
     grouped_vpl_cone_sums,
-    in_cone,
     in_vpl_cone,
     inside_vpl_cone,
     lobe_cones,
@@ -132,6 +131,32 @@ class LobeSplit:
     def in_vpl_cone(self, A: TransportMatrix):
         vc = self.vpl_cones
         return None if vc is None else (lambda i, j, active=True: in_vpl_cone(A, vc, i, j, active))
+
+    def leave_for(self) -> LeaveFor | None:
+        """The pairs the lobe stages sum, as a test on an element's own VPL gathers: VPL j in K_i
+        (:func:`~lightslice_mi.lightslice.lobes.in_cone`) or gather point i in VPL j's cone
+        (:func:`~lightslice_mi.lightslice.lobes.in_vpl_cone`), with i's cone gathered once per row."""
+        cones, vc = self.cones, self.vpl_cones
+        if cones is None and vc is None:
+            return None
+
+        def leave_for(i: mi.UInt32, row: Row):
+            if cones is not None:
+                axis = dr.gather(mi.Vector3f, cones.axis, i, row.active)
+                cos_c = dr.gather(mi.Float, cones.cos, i, row.active)
+
+            def leave(j: mi.UInt32, ray: ShadowRay) -> mi.Bool:
+                out = mi.Bool(False)
+                if cones is not None:
+                    out |= dr.dot(ray.w, axis) >= cos_c
+                if vc is not None:
+                    out |= inside_vpl_cone(row.it.p - ray.p, dr.gather(mi.Vector3f, vc.axis, j, ray.active),
+                                           dr.gather(mi.Float, vc.cos, j, ray.active))
+                return out
+
+            return leave
+
+        return leave_for
 
 
 @dataclass
@@ -265,8 +290,6 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
     c_max, s, S = clusters.c_max, gp.spp, clusters.num_reps
     slice_id = slices.slice_id
     rep_col, rep_w = clusters.rep_col, clusters.rep_weight
-    cones = lobes.cones if lobes is not None else None
-    vc = lobes.vpl_cones if lobes is not None else None
     own = res.active and len(glossy) > 0
     fused = own and shares_compact(res, spread)
     if own:
@@ -297,20 +320,16 @@ def reconstruction_pairs(A: TransportMatrix, slices: Slices, clusters: PerSliceC
 
         return pairs
 
+    lobe_leave = lobes.leave_for() if lobes is not None else None
+
     def leave_for(i: mi.UInt32, row: Row):
-        if cones is not None:
-            axis, cos_c = dr.gather(mi.Vector3f, cones.axis, i, row.active), dr.gather(mi.Float, cones.cos, i,
-                                                                                         row.active)
+        # the lobe part sum_{j in K_i} A(i, j) and the VPL cones' pairs are summed (or sampled)
+        # below, the near field's pairs by stage 4c
+        lobe = lobe_leave(i, row) if lobe_leave is not None else None
 
         def leave(j: mi.UInt32, ray: ShadowRay) -> mi.Bool:
-            out = mi.Bool(False)
-            if cones is not None:
-                # the lobe part sum_{j in K_i} A(i, j) is summed (or sampled) below: :func:`in_cone`
-                out |= dr.dot(ray.w, axis) >= cos_c
-            if vc is not None:  # likewise the pairs in VPL cones: :func:`in_vpl_cone`
-                out |= inside_vpl_cone(row.it.p - ray.p, dr.gather(mi.Vector3f, vc.axis, j, ray.active),
-                                       dr.gather(mi.Float, vc.cos, j, ray.active))
-            if near is not None:  # summed exactly by the near field (stage 4c)
+            out = lobe(j, ray) if lobe is not None else mi.Bool(False)
+            if near is not None:
                 out |= near.holds_at(row.it.p, ray.p, ray.is_dir)
             return out
 
@@ -362,14 +381,10 @@ def reconstruct(A: TransportMatrix, slices: Slices, clusters: PerSliceClusters, 
                                                 cones=cones)
     if near is not None:
         with timed(times, "near_field", A.progress):
-            def leave(i: mi.UInt32, j: mi.UInt32, active: mi.Bool) -> mi.Bool:
-                # the pairs of the lobe cones, summed above
-                out = in_cone(A, cones, i, j, active) if cones is not None else mi.Bool(False)
-                return out | in_vc(i, j, active) if in_vc is not None else out
-
-            # its pairs are counted in the stage's stats (near_field_rays), not as lobe pairs
+            # its pairs are counted in the stage's stats (near_field_rays), not as lobe pairs; the
+            # lobe cones' pairs are summed above
             near_sums(A, near, np.asarray(slice_id), slices.count, estimate,
-                      leave if lobes is not None else None)
+                      lobes.leave_for() if lobes is not None else None)
     if res.active and c_max > 0:
         # the resampled gather points have no cone of their own (glossy_without_cone); a chosen VPL
         # whose cone holds the gather point is dropped after the choice, the pair being summed above;
