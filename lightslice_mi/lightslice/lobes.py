@@ -591,8 +591,7 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
     Yields chunks ``(g, i, j)``: g indexes ``gids``. Every gather point is tested against all
     candidates of its slice in lanes of at most ``CHUNK``; hits are compressed. With ``strata``
     (``(stride, first)`` per gather point, :func:`cone_strata`) gather point g is tested only against
-    its candidates first[g], first[g] + stride[g], ... Where ``pred(i, j)`` returns (hit, flag)
-    instead of hit, a yielded j whose flag holds carries ``THIN_BIT``.
+    its candidates first[g], first[g] + stride[g], ... ``pred(i, j)`` replaces the cone test.
     """
     if len(gids) == 0 or len(cand) == 0:
         return
@@ -624,9 +623,6 @@ def cone_pairs(A: TransportMatrix, cones: LobeCones | None, gids: np.ndarray, gs
             j = dr.gather(mi.UInt32, cand_d, dr.gather(mi.UInt32, cstart_d, g) + c)
             i = dr.gather(mi.UInt32, gid_d, g)
             hit = in_cone(A, cones, i, j) if pred is None else pred(i, j)
-            if isinstance(hit, tuple):
-                hit, flagged = hit
-                j = dr.select(flagged, j | THIN_BIT, j)
             dr.schedule(hit, g, i, j)
             idx = dr.compress(hit)
             if dr.width(idx) == 0:

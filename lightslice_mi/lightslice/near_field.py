@@ -44,6 +44,7 @@ NEAR_FIELD = 4.0
 #: Groups whose near lists are built and summed at once (their lists are held together).
 GROUP_BATCH = 1 << 12
 
+
 @dataclass(frozen=True)
 class NearField:
     """The near fields N_i of radius ``radius`` (world units, ``near_field`` x d_min)."""
