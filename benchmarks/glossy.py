@@ -55,6 +55,7 @@ from lightslice_mi.progress import set_quiet
 SETTINGS = {
     "resample (default)": {},
     "resample every cluster": {"glossy_compact": 0.0},
+    **{f"compact {c}": {"glossy_compact": c} for c in (0.2, 0.3, 0.5)},
     "shared candidates": {"glossy_defensive": 0.0},
     **{f"lobe thin {q}": {"lobe_thin": q} for q in (1, 2, 4, 8)},
     "defensive 0.25": {"glossy_defensive": 0.25},
